@@ -1,0 +1,14 @@
+# eval.py: the training config is composed only to check the overrides given on the
+# command line; the checkpoint's own stored config is what gets evaluated.
+defaults:
+  - train_diffusion_unet_hybrid
+  - _self_
+
+checkpoint: ???
+use_ema: true
+device: auto
+output_dir: ${checkpoint_run_dir:${checkpoint}}/eval_${now:%Y.%m.%d-%H.%M.%S}
+
+hydra:
+  run:
+    dir: ${output_dir}

@@ -1,0 +1,28 @@
+# @package _global_
+# CPU-sized preset (minutes on a laptop-class CPU): images resized to 96x128,
+# a small UNet, the thesis's temporal setup and diffusion schedule.
+exp_name: cpu_small
+
+task:
+  image_shape: [3, 96, 128]
+
+crop_shape: [86, 115]
+
+policy:
+  down_dims: [64, 128, 256]
+
+dataloader:
+  batch_size: 16
+  num_workers: 1
+
+val_dataloader:
+  batch_size: 16
+  num_workers: 1
+
+training:
+  num_epochs: 30
+  lr_warmup_steps: 50
+  val_every: 5
+  sample_every: 5
+  rollout_every: 10
+  checkpoint_every: 5

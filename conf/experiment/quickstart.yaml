@@ -1,0 +1,9 @@
+# @package _global_
+# The README's main job: the CPU-sized preset on the dataset the quickstart prepares.
+defaults:
+  - cpu_small
+
+exp_name: quickstart
+
+task:
+  dataset_path: data/quickstart_pouring.zarr

@@ -1,0 +1,3 @@
+# Observation variant: top and both wrist cameras and joint state.
+name: multi_view
+keys: [camera_0, camera_1, camera_2, robot_state]

@@ -1,0 +1,3 @@
+# Observation variant: all three cameras, joint state and raw joint torque.
+name: multi_view_torque
+keys: [camera_0, camera_1, camera_2, robot_state, joint_torque]

@@ -1,0 +1,53 @@
+# Real dual-arm KUKA pouring demonstrations (zarr replay buffer, schema in the README).
+name: kuka_pouring
+
+dataset_path: data/kuka_pouring.zarr
+image_shape: [3, 240, 320]
+
+# Every observation key this task provides; the obs variant selects from them.
+shape_meta:
+  obs:
+    camera_0:
+      shape: ${task.image_shape}
+      type: rgb
+    camera_1:
+      shape: ${task.image_shape}
+      type: rgb
+    camera_2:
+      shape: ${task.image_shape}
+      type: rgb
+    robot_state:
+      shape: [16]
+      type: low_dim
+    joint_torque:
+      shape: [14]
+      type: low_dim
+  action:
+    shape: [16]
+
+dataset:
+  _target_: diffpour.dataset.pouring_image_dataset.PouringImageDataset
+  dataset_path: ${task.dataset_path}
+  shape_meta: ${shape_meta}
+  horizon: ${horizon}
+  n_obs_steps: ${n_obs_steps}
+  n_action_steps: ${n_action_steps}
+  n_latency_steps: ${n_latency_steps}
+  seed: 42
+  val_ratio: 0.1
+  max_train_episodes: null
+  in_memory: true
+  torque_representation: raw
+
+# Real data has no simulator: nothing to roll out during training.
+env_runner:
+  _target_: diffpour.env_runner.base_runner.NullRunner
+
+# eval.py: offline action error on the validation episodes.
+eval_runner:
+  _target_: diffpour.env_runner.offline_eval.OfflineActionErrorRunner
+  episodes: val           # val | all (all: e.g. a held-out recording given by task.dataset_path)
+  dataset: ${task.dataset}
+  window_stride: ${n_action_steps}
+  max_windows: null
+  batch_size: 32

@@ -1,0 +1,142 @@
+# Training workspace for the hybrid (image + low-dim) diffusion policy.
+# Defaults follow the thesis (Appendix A) plus the official real-robot extras:
+# 216x288 random crop (centre crop at evaluation), GroupNorm ResNet, EMA, AdamW betas.
+defaults:
+  - task: kuka_pouring
+  - obs: multi_view_torque
+  - _self_
+
+name: train_diffusion_unet_hybrid
+_target_: diffpour.workspace.train_diffusion_unet_hybrid_workspace.TrainDiffusionUnetHybridWorkspace
+
+task_name: ${task.name}
+exp_name: default
+
+# The task lists every key it provides; the obs variant picks some of them.
+shape_meta: ${select_shape_meta:${task.shape_meta},${obs.keys}}
+
+horizon: 8
+n_obs_steps: 3
+n_action_steps: 6
+n_latency_steps: 0
+crop_shape: [216, 288]
+
+policy:
+  _target_: diffpour.policy.diffusion_unet_hybrid_image_policy.DiffusionUnetHybridImagePolicy
+  shape_meta: ${shape_meta}
+  noise_scheduler:
+    _target_: diffusers.DDPMScheduler
+    num_train_timesteps: 100
+    beta_start: 0.0001
+    beta_end: 0.02
+    beta_schedule: squaredcos_cap_v2
+    variance_type: fixed_small
+    clip_sample: true
+    prediction_type: epsilon
+  obs_encoder:
+    _target_: diffpour.model.vision.multi_image_obs_encoder.MultiImageObsEncoder
+    shape_meta: ${shape_meta}
+    rgb_model:
+      _target_: diffpour.model.vision.resnet.get_resnet
+      name: resnet18
+      weights: null
+      norm: group
+      head: spatial_softmax
+      num_keypoints: 32
+    resize_shape: null
+    crop_shape: ${crop_shape}
+    random_crop: true
+    share_rgb_model: false
+    imagenet_norm: false
+    freeze_rgb: true
+  horizon: ${horizon}
+  n_action_steps: ${n_action_steps}
+  n_obs_steps: ${n_obs_steps}
+  n_latency_steps: ${n_latency_steps}
+  num_inference_steps: 100
+  diffusion_step_embed_dim: 128
+  down_dims: [256, 512, 1024]
+  kernel_size: 5
+  n_groups: 8
+  cond_predict_scale: true
+
+ema:
+  _target_: diffpour.model.diffusion.ema_model.EMAModel
+  update_after_step: 0
+  inv_gamma: 1.0
+  power: 0.75
+  min_value: 0.0
+  max_value: 0.9999
+
+dataloader:
+  batch_size: 64
+  num_workers: 2
+  shuffle: true
+  pin_memory: false
+  persistent_workers: false
+
+val_dataloader:
+  batch_size: 64
+  num_workers: 2
+  shuffle: false
+  pin_memory: false
+  persistent_workers: false
+
+optimizer:
+  _target_: torch.optim.AdamW
+  lr: 1.0e-4
+  betas: [0.95, 0.999]
+  eps: 1.0e-8
+  weight_decay: 1.0e-6
+
+training:
+  device: auto            # cuda when available, else cpu
+  seed: 42
+  deterministic: false    # torch.use_deterministic_algorithms (bitwise-reproducible resume)
+  resume: true            # continue from checkpoints/latest.ckpt of the run directory
+  lr_scheduler: cosine
+  lr_warmup_steps: 500
+  num_epochs: 3000
+  max_epochs_per_run: null  # stop (with a checkpoint) after this many epochs; rerun to resume
+  gradient_accumulate_every: 1
+  max_grad_norm: null     # gradient clipping by global norm when set
+  use_ema: true
+  val_every: 1
+  sample_every: 5
+  rollout_every: 50
+  checkpoint_every: 50
+  max_train_steps: null   # batches per epoch (debugging)
+  max_val_steps: null
+  tqdm_interval_sec: 1.0
+
+logging:
+  project: diffpour
+  mode: ${oc.env:WANDB_MODE,offline}   # offline | online | disabled
+  name: ${now:%Y.%m.%d-%H.%M.%S}_${name}_${task_name}_${obs.name}
+  tags: ["${name}", "${task_name}", "${obs.name}", "${exp_name}"]
+  group: null
+
+checkpoint:
+  topk:
+    monitor_key: train_loss
+    mode: min
+    k: 5
+
+hydra:
+  job:
+    config:
+      override_dirname:
+        kv_sep: "="
+        item_sep: ","
+        exclude_keys:
+          - task.dataset_path
+          - training.device
+          - training.resume
+          - logging.mode
+          - dataloader.num_workers
+          - val_dataloader.num_workers
+  run:
+    dir: outputs/${now:%Y.%m.%d}/${now:%H.%M.%S}_${name}_${task_name}_${obs.name}
+  sweep:
+    dir: multirun/${now:%Y.%m.%d}/${now:%H.%M.%S}_${name}_${task_name}
+    subdir: ${hydra.job.override_dirname}

@@ -1,0 +1,72 @@
+"""Compression codecs for replay-buffer arrays.
+
+Image arrays are stored one frame per chunk with a JPEG codec; low-dimensional arrays are
+chunked along time with Blosc/zstd. ``register_codecs`` makes imagecodecs' numcodecs codecs
+(``imagecodecs_jpeg``, ``imagecodecs_jpeg2k``, ...) known to numcodecs so stores written by
+other tools (e.g. diffusion_policy's real-robot datasets) open.
+
+Why JPEG (quality 90) for frames: on a 240x320 natural image it takes ~25 kB/frame and
+decodes in ~0.45 ms, where Jpeg2k (the codec diffusion_policy's real datasets use) needs
+~9 ms and JPEG XL ~7 ms; a data loader decodes 9 frames per sample, so decode time, not
+disk size, bounds throughput. 150 demos x 300 steps x 3 cameras stays ~3.4 GB in memory.
+"""
+
+from __future__ import annotations
+
+import numcodecs
+import numpy as np
+from numcodecs.abc import Codec
+
+DEFAULT_JPEG_QUALITY = 90
+DEFAULT_LOW_DIM_CHUNK_BYTES = 2**20  # ~1 MiB of raw data per low-dim chunk
+
+_registered = False
+
+
+def register_codecs() -> None:
+    """Register imagecodecs' numcodecs codecs (idempotent, cheap after the first call)."""
+    global _registered
+    if _registered:
+        return
+    import imagecodecs.numcodecs
+
+    imagecodecs.numcodecs.register_codecs(verbose=False)
+    _registered = True
+
+
+def is_image_array(shape: tuple[int, ...], dtype: np.dtype) -> bool:
+    """(T, H, W, C) uint8 with 1, 3 or 4 channels is treated as a camera stream."""
+    return (
+        np.dtype(dtype) == np.uint8
+        and len(shape) == 4
+        and shape[-1] in (1, 3, 4)
+        and shape[1] >= 8
+        and shape[2] >= 8
+    )
+
+
+def jpeg_codec(quality: int = DEFAULT_JPEG_QUALITY) -> Codec:
+    register_codecs()
+    import imagecodecs.numcodecs
+
+    return imagecodecs.numcodecs.Jpeg(level=quality)
+
+
+def blosc_codec(clevel: int = 5) -> Codec:
+    return numcodecs.Blosc(cname="zstd", clevel=clevel, shuffle=numcodecs.Blosc.SHUFFLE)
+
+
+def default_chunks(shape: tuple[int, ...], dtype: np.dtype) -> tuple[int, ...]:
+    """One frame per chunk for images; ~1 MiB time chunks for everything else."""
+    shape = tuple(int(s) for s in shape)
+    if is_image_array(shape, dtype):
+        return (1, *shape[1:])
+    row_bytes = max(1, int(np.prod(shape[1:], dtype=np.int64)) * np.dtype(dtype).itemsize)
+    rows = max(1, DEFAULT_LOW_DIM_CHUNK_BYTES // row_bytes)
+    return (rows, *shape[1:])
+
+
+def default_compressor(shape: tuple[int, ...], dtype: np.dtype) -> Codec:
+    if is_image_array(shape, dtype) and shape[-1] in (1, 3):
+        return jpeg_codec()
+    return blosc_codec()

@@ -1,0 +1,168 @@
+"""Training windows from a ``kuka_pouring`` replay buffer (real or simulated demos)."""
+
+from __future__ import annotations
+
+import copy
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.common.sampler import SequenceSampler, downsample_mask, get_val_mask
+from diffpour.dataset.base_dataset import BaseImageDataset
+from diffpour.dataset.shape_meta import check_finite, parse_shape_meta, validate_against_shape_meta
+from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
+
+TORQUE_REPRESENTATIONS = ("raw",)
+
+
+def _plain(obj: Any) -> Any:
+    """OmegaConf containers -> dicts/lists, so shape_meta from Hydra works as given."""
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(obj, (DictConfig, ListConfig)):
+            return OmegaConf.to_container(obj, resolve=True)
+    except ImportError:  # pragma: no cover - omegaconf is a dependency
+        pass
+    return obj
+
+
+def frames_to_tensor(frames: np.ndarray, hw: tuple[int, int]) -> torch.Tensor:
+    """(K, H', W', C) uint8 -> (K, C, H, W) float32 in [0, 1], resized when sizes differ."""
+    h, w = hw
+    if frames.shape[1:3] != (h, w):
+        shrink = frames.shape[1] > h or frames.shape[2] > w
+        interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+        frames = np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
+        if frames.ndim == 3:  # cv2 drops a single channel
+            frames = frames[..., None]
+    chw = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
+    out = torch.empty(chw.shape, dtype=torch.float32)
+    out.copy_(chw)
+    return out.mul_(1.0 / 255.0)
+
+
+class PouringImageDataset(BaseImageDataset):
+    """Windows of ``horizon`` steps: the first ``n_obs_steps`` are observations, the whole
+    window is the action target (not shifted by latency; the policy picks the chunk).
+
+    Padding: ``pad_before = n_obs_steps - 1`` and ``pad_after = n_action_steps - 1 +
+    n_latency_steps`` repeat an episode's first / last step.
+    """
+
+    def __init__(
+        self,
+        dataset_path: str | os.PathLike,
+        shape_meta: Mapping[str, Any],
+        horizon: int = 8,
+        n_obs_steps: int = 3,
+        n_action_steps: int = 6,
+        n_latency_steps: int = 0,
+        seed: int = 42,
+        val_ratio: float = 0.0,
+        max_train_episodes: int | None = None,
+        in_memory: bool = True,
+        torque_representation: str = "raw",
+    ):
+        super().__init__()
+        if torque_representation not in TORQUE_REPRESENTATIONS:
+            raise ValueError(
+                f"torque_representation must be one of {TORQUE_REPRESENTATIONS}, found "
+                f"{torque_representation!r}"
+            )
+        if n_obs_steps < 1 or n_obs_steps > horizon:
+            raise ValueError(f"n_obs_steps must be in [1, horizon={horizon}], found {n_obs_steps}")
+        self.dataset_path = str(dataset_path)
+        self.shape_meta = _plain(shape_meta)
+        self.horizon = int(horizon)
+        self.n_obs_steps = int(n_obs_steps)
+        self.n_action_steps = int(n_action_steps)
+        self.n_latency_steps = int(n_latency_steps)
+        self.torque_representation = torque_representation
+        self.seed = seed
+
+        specs, self.action_shape = parse_shape_meta(self.shape_meta)
+        self.rgb_keys = [s.key for s in specs if s.type == "rgb"]
+        self.low_dim_keys = [s.key for s in specs if s.type == "low_dim"]
+        self.rgb_hw = {s.key: (s.shape[1], s.shape[2]) for s in specs if s.type == "rgb"}
+
+        on_disk = ReplayBuffer.open(self.dataset_path, mode="r")
+        validate_against_shape_meta(on_disk, specs, self.action_shape, self.dataset_path)
+        keys = self.rgb_keys + self.low_dim_keys + ["action"]
+        if in_memory:
+            self.replay_buffer = ReplayBuffer.copy_from_path(self.dataset_path, keys=keys)
+        else:
+            self.replay_buffer = on_disk
+        self._low_dim = {k: np.asarray(self.replay_buffer[k][:]) for k in self.low_dim_keys}
+        self._low_dim["action"] = np.asarray(self.replay_buffer["action"][:])
+        check_finite(self.replay_buffer, list(self._low_dim), self.dataset_path, self._low_dim)
+
+        n_episodes = self.replay_buffer.n_episodes
+        if n_episodes == 0:
+            raise ValueError(f"dataset {self.dataset_path} holds no episodes")
+        self.val_mask = get_val_mask(n_episodes, val_ratio, seed)
+        self.train_mask = downsample_mask(~self.val_mask, max_train_episodes, seed)
+        self.sampler = self._make_sampler(self.train_mask)
+
+    def _make_sampler(self, mask: np.ndarray) -> SequenceSampler:
+        obs_keys = self.rgb_keys + self.low_dim_keys
+        return SequenceSampler(
+            self.replay_buffer,
+            sequence_length=self.horizon,
+            pad_before=self.n_obs_steps - 1,
+            pad_after=self.n_action_steps - 1 + self.n_latency_steps,
+            keys=obs_keys + ["action"],
+            key_first_k={k: self.n_obs_steps for k in obs_keys},
+            episode_mask=mask,
+        )
+
+    # ------------------------------------------------------------------ splits / stats
+    def get_validation_dataset(self) -> PouringImageDataset:
+        val = copy.copy(self)
+        val.train_mask = self.val_mask.copy()
+        val.val_mask = np.zeros_like(self.val_mask)
+        val.sampler = self._make_sampler(val.train_mask)
+        return val
+
+    def _training_rows(self) -> np.ndarray:
+        ends = self.replay_buffer.episode_ends
+        starts = np.concatenate([[0], ends[:-1]])
+        idx = [np.arange(starts[e], ends[e]) for e in np.flatnonzero(self.train_mask)]
+        return np.concatenate(idx) if idx else np.zeros(0, dtype=np.int64)
+
+    def get_normalizer(self, mode: str = "limits", **kwargs) -> LinearNormalizer:
+        """Low-dim obs and action fitted on this split's episodes; rgb keys identity."""
+        rows = self._training_rows()
+        data = {k: self._low_dim[k][rows] for k in self.low_dim_keys + ["action"]}
+        normalizer = LinearNormalizer().fit(data, mode=mode, **kwargs)
+        for key in self.rgb_keys:
+            normalizer[key] = SingleFieldLinearNormalizer.create_identity()
+        return normalizer
+
+    def get_all_actions(self) -> torch.Tensor:
+        return torch.from_numpy(self._low_dim["action"][self._training_rows()].astype(np.float32))
+
+    # ------------------------------------------------------------------ samples
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+    def __getitem__(self, idx: int) -> dict[str, Any]:
+        sample = self.sampler.sample_sequence(idx)
+        obs = {k: frames_to_tensor(sample[k], self.rgb_hw[k]) for k in self.rgb_keys}
+        for key in self.low_dim_keys:
+            obs[key] = torch.from_numpy(sample[key].astype(np.float32, copy=False))
+        action = torch.from_numpy(sample["action"].astype(np.float32, copy=False))
+        return {"obs": obs, "action": action}
+
+    def __repr__(self) -> str:
+        return (
+            f"PouringImageDataset({self.dataset_path}, samples={len(self)}, "
+            f"train_episodes={int(self.train_mask.sum())}, "
+            f"val_episodes={int(self.val_mask.sum())}, "
+            f"rgb={self.rgb_keys}, low_dim={self.low_dim_keys})"
+        )

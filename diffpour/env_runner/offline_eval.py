@@ -1,0 +1,123 @@
+"""Offline evaluation on recorded data: error of the executed action chunk per dimension.
+
+Real demonstrations have no simulator to roll out in; what can be measured is how far the
+actions a policy would execute are from the demonstrator's, on episodes it did not train on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import torch
+import tqdm
+from torch.utils.data import ConcatDataset, DataLoader, Subset
+
+from diffpour.common.pytorch_util import to_device
+from diffpour.env_runner.base_runner import BaseRunner
+
+# Order of the 16 action dimensions of the kuka_pouring schema (same as robot_state).
+KUKA_ACTION_NAMES = (
+    [f"left_q{i}" for i in range(1, 8)]
+    + [f"right_q{i}" for i in range(1, 8)]
+    + ["left_gripper", "right_gripper"]
+)
+RESULT_FILE = "offline_action_error.json"
+
+
+class OfflineActionErrorRunner(BaseRunner):
+    """Mean squared error (robot units) of ``predict_action`` against the recorded actions.
+
+    ``episodes="val"`` uses the dataset's validation episodes; ``"all"`` every episode
+    (for a held-out recording given as the dataset). Every ``window_stride``-th window is
+    evaluated, at most ``max_windows``; the compared chunk is the executed one,
+    ``action[start : start + n_action_steps]`` with ``start = n_obs_steps - 1 + n_latency_steps``.
+    """
+
+    def __init__(
+        self,
+        output_dir: str | os.PathLike,
+        dataset,
+        episodes: str = "val",
+        window_stride: int = 1,
+        max_windows: int | None = None,
+        batch_size: int = 32,
+        num_workers: int = 0,
+        seed: int = 0,
+        action_names: list[str] | None = None,
+    ):
+        super().__init__(output_dir)
+        if episodes not in ("val", "all"):
+            raise ValueError(f"eval_runner.episodes: expected 'val' or 'all', found {episodes!r}")
+        if window_stride < 1:
+            raise ValueError(f"eval_runner.window_stride: expected >= 1, found {window_stride}")
+        self.dataset = dataset
+        self.episodes = episodes
+        self.window_stride = window_stride
+        self.max_windows = max_windows
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.seed = seed
+        self.action_names = action_names
+
+    def _windows(self):
+        val = self.dataset.get_validation_dataset()
+        if self.episodes == "val":
+            if len(val) == 0:
+                raise ValueError(
+                    "offline evaluation on validation episodes, but the dataset has none "
+                    "(task.dataset.val_ratio=0?); train with val_ratio > 0, or evaluate a "
+                    "held-out recording with task.dataset_path=... task.eval_runner.episodes=all"
+                )
+            source = val
+        else:
+            source = ConcatDataset([d for d in (self.dataset, val) if len(d) > 0])
+        indices = list(range(0, len(source), self.window_stride))
+        if self.max_windows is not None:
+            indices = indices[: self.max_windows]
+        return Subset(source, indices)
+
+    @torch.no_grad()
+    def run(self, policy) -> dict[str, float]:
+        windows = self._windows()
+        loader = DataLoader(
+            windows, batch_size=self.batch_size, shuffle=False, num_workers=self.num_workers
+        )
+        start = policy.n_obs_steps - 1 + policy.n_latency_steps
+        generator = torch.Generator(device=policy.device).manual_seed(self.seed)
+        sq_sum = None
+        count = 0
+        for batch in tqdm.tqdm(loader, desc="Offline evaluation", leave=False):
+            batch = to_device(batch, policy.device)
+            executed = policy.predict_action(batch["obs"], generator=generator)["action"]
+            target = batch["action"][:, start : start + executed.shape[1]]
+            err = ((executed - target) ** 2).sum(dim=(0, 1)).double().cpu()
+            sq_sum = err if sq_sum is None else sq_sum + err
+            count += target.shape[0] * target.shape[1]
+        per_dim = (sq_sum / count).numpy()
+        names = self.action_names or (
+            KUKA_ACTION_NAMES if len(per_dim) == len(KUKA_ACTION_NAMES)
+            else [f"dim_{i}" for i in range(len(per_dim))]
+        )
+        if len(names) != len(per_dim):
+            raise ValueError(
+                f"eval_runner.action_names: {len(names)} names for {len(per_dim)} action dims"
+            )
+        metrics = {"offline/action_mse": float(per_dim.mean())}
+        metrics.update({f"offline/action_mse/{n}": float(v) for n, v in zip(names, per_dim, strict=True)})
+        metrics["offline/n_windows"] = float(len(windows))
+        self.output_dir.mkdir(parents=True, exist_ok=True)
+        with open(self.output_dir / RESULT_FILE, "w", encoding="utf-8") as f:
+            json.dump(
+                {
+                    "episodes": self.episodes,
+                    "n_windows": len(windows),
+                    "action_mse": float(per_dim.mean()),
+                    "action_rmse_per_dim": dict(zip(names, np.sqrt(per_dim).tolist(), strict=True)),
+                    "action_mse_per_dim": dict(zip(names, per_dim.tolist(), strict=True)),
+                },
+                f,
+                indent=2,
+            )
+        return metrics

@@ -1,0 +1,241 @@
+"""Closed-loop evaluation of a policy in the simulated pouring task.
+
+Execution follows the robot: the policy sees the last ``n_obs_steps`` observations, predicts
+a chunk, and ``n_action_steps`` of it are executed before the next inference. With
+``n_latency_steps`` > 0 the arms hold their last target for that many control steps before
+the chunk starts (the time inference takes on the robot); the policy already skips those
+steps at the start of its chunk.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import tqdm
+
+from diffpour.dataset.pouring_image_dataset import frames_to_tensor
+from diffpour.dataset.shape_meta import parse_shape_meta
+from diffpour.env_runner.base_runner import BaseRunner
+from diffpour.env_runner.env_workers import EnvWorkerPool
+from diffpour.env_runner.subtask_report import (
+    SUBTASKS,
+    failure_mode_counts,
+    format_subtask_table,
+    subtask_counts,
+)
+
+VIDEO_KEYS = ("camera_0", "camera_1", "camera_2")
+
+
+def make_pouring_env(**env_kwargs):
+    """Module-level factory so worker processes can build the env from pickled kwargs."""
+    from diffpour.sim.pouring_env import PouringEnv
+
+    return PouringEnv(**env_kwargs)
+
+
+@dataclass
+class _Trial:
+    index: int
+    seed: int
+    history: deque
+    record: bool
+    steps: int = 0
+    latencies_s: list[float] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)
+    last_info: dict[str, Any] = field(default_factory=dict)
+    last_target: np.ndarray | None = None
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
+    """RGB frames -> mp4 (OpenCV's mp4v encoder, available without extra packages)."""
+    if not frames:
+        return
+    height, width = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+    try:
+        for frame in frames:
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+
+
+class SimPouringRunner(BaseRunner):
+    """Rolls a policy out on fixed evaluation seeds and scores the thesis's subtasks.
+
+    Seeds start at ``seed_start``, far from the seeds demonstrations are collected on, so
+    evaluation scenes are never training scenes.
+    """
+
+    def __init__(
+        self,
+        output_dir: str | os.PathLike,
+        shape_meta: dict,
+        n_obs_steps: int,
+        n_action_steps: int,
+        n_latency_steps: int = 0,
+        n_trials: int = 20,
+        seed_start: int = 1_000_000,
+        max_steps: int = 900,
+        n_workers: int = 2,
+        n_videos: int = 2,
+        num_inference_steps: int | None = None,
+        env_kwargs: dict | None = None,
+        control_hz: float = 10.0,
+        show_progress: bool = True,
+    ):
+        super().__init__(output_dir)
+        self.specs, _ = parse_shape_meta(shape_meta)
+        self.n_obs_steps = int(n_obs_steps)
+        self.n_action_steps = int(n_action_steps)
+        self.n_latency_steps = int(n_latency_steps)
+        self.n_trials = int(n_trials)
+        self.seed_start = int(seed_start)
+        self.max_steps = int(max_steps)
+        self.n_workers = max(1, min(int(n_workers), self.n_trials))
+        self.n_videos = int(n_videos)
+        self.num_inference_steps = num_inference_steps
+        self.env_kwargs = dict(env_kwargs or {})
+        self.control_hz = float(control_hz)
+        self.show_progress = show_progress
+
+    # -- observation handling -----------------------------------------------------------
+    def _policy_obs(self, trials: list[_Trial], device: torch.device) -> dict[str, torch.Tensor]:
+        obs = {}
+        for spec in self.specs:
+            if spec.type == "rgb":
+                per_trial = [
+                    frames_to_tensor(np.stack([o[spec.key] for o in t.history]), spec.shape[1:])
+                    for t in trials
+                ]
+            else:
+                per_trial = [
+                    torch.from_numpy(np.stack([o[spec.key] for o in t.history]).astype(np.float32))
+                    for t in trials
+                ]
+            obs[spec.key] = torch.stack(per_trial).to(device)
+        return obs
+
+    def _start(self, pool: EnvWorkerPool, assignments: dict[int, _Trial]) -> None:
+        first = pool.reset({w: t.seed for w, t in assignments.items()})
+        for w, trial in assignments.items():
+            obs = first[w]
+            trial.history.extend([obs] * self.n_obs_steps)
+            trial.last_target = np.asarray(obs["robot_state"], dtype=np.float32).copy()
+            if trial.record:
+                trial.frames.append(np.concatenate([obs[k] for k in VIDEO_KEYS], axis=1))
+
+    def _outcome(self, trial: _Trial) -> dict[str, Any]:
+        info = trial.last_info
+        subtasks = info.get("subtasks", {})
+        return {
+            "trial": trial.index,
+            "seed": trial.seed,
+            **{name: bool(subtasks.get(name, False)) for name in SUBTASKS},
+            "failure_mode": info.get("failure_mode", "none")
+            if not subtasks.get("success", False)
+            else "none",
+            "timed_out": not subtasks.get("success", False)
+            and info.get("failure_mode", "none") == "none",
+            "steps": trial.steps,
+            "inference_latency_s": trial.latencies_s,
+            "grains": info.get("grains", {}),
+        }
+
+    # -- main loop ---------------------------------------------------------------------
+    @torch.inference_mode()
+    def run(self, policy) -> dict[str, float]:
+        policy.eval()
+        out_dir = Path(self.output_dir)
+        video_dir = out_dir / "videos"
+        if self.n_videos > 0:
+            video_dir.mkdir(parents=True, exist_ok=True)
+        pending = deque(
+            _Trial(k, self.seed_start + k, deque(maxlen=self.n_obs_steps), k < self.n_videos)
+            for k in range(self.n_trials)
+        )
+        results: list[dict[str, Any]] = []
+        make_env = functools.partial(make_pouring_env, **self.env_kwargs)
+        bar = tqdm.tqdm(
+            total=self.n_trials, desc="Eval rollouts", leave=False, disable=not self.show_progress
+        )
+        with EnvWorkerPool(make_env, self.n_workers, video_keys=VIDEO_KEYS) as pool:
+            active: dict[int, _Trial] = {}
+            while pending or active:
+                free = [w for w in range(len(pool)) if w not in active]
+                starting = {w: pending.popleft() for w in free if pending}
+                if starting:
+                    self._start(pool, starting)
+                    active.update(starting)
+                workers = sorted(active)
+                batch = self._policy_obs([active[w] for w in workers], policy.device)
+                tic = time.perf_counter()
+                action = policy.predict_action(
+                    batch, num_inference_steps=self.num_inference_steps
+                )["action"]
+                latency = time.perf_counter() - tic
+                action = action.float().cpu().numpy()
+                chunks = {}
+                for row, w in enumerate(workers):
+                    trial = active[w]
+                    trial.latencies_s.append(latency)
+                    hold = np.repeat(trial.last_target[None], self.n_latency_steps, axis=0)
+                    chunk = np.concatenate([hold, action[row]], axis=0)
+                    budget = self.max_steps - trial.steps
+                    chunks[w] = chunk[:budget]
+                    trial.last_target = action[row, -1]
+                reports = pool.execute(chunks, {w: active[w].record for w in workers})
+                for w, report in reports.items():
+                    trial = active[w]
+                    trial.steps += len(report.observations)
+                    trial.history.extend(report.observations)
+                    trial.frames.extend(report.frames)
+                    if report.infos:
+                        trial.last_info = report.infos[-1]
+                    if report.done or trial.steps >= self.max_steps:
+                        results.append(self._outcome(trial))
+                        if trial.record:
+                            write_video(
+                                video_dir / f"trial_{trial.index:03d}_seed_{trial.seed}.mp4",
+                                trial.frames,
+                                self.control_hz,
+                            )
+                        del active[w]
+                        bar.update(1)
+        bar.close()
+        results.sort(key=lambda r: r["trial"])
+        return self._summarize(results, out_dir)
+
+    def _summarize(self, results: list[dict[str, Any]], out_dir: Path) -> dict[str, float]:
+        counts = subtask_counts(results)
+        latencies = np.concatenate([r["inference_latency_s"] for r in results])
+        log = {f"test/{name}_rate": counts[name] / len(results) for name in SUBTASKS}
+        # A graded score: the fraction of the four subtasks reached, averaged over trials.
+        log["test/mean_score"] = float(
+            np.mean([sum(r[name] for name in SUBTASKS) / len(SUBTASKS) for r in results])
+        )
+        log["test/inference_latency_median_s"] = float(np.median(latencies))
+        out_dir.mkdir(parents=True, exist_ok=True)
+        summary = {
+            "n_trials": len(results),
+            "subtask_counts": counts,
+            "failure_modes": failure_mode_counts(results),
+            "metrics": log,
+            "trials": results,
+        }
+        (out_dir / "eval_log.json").write_text(json.dumps(summary, indent=2))
+        table = format_subtask_table({"policy": results})
+        (out_dir / "subtask_table.md").write_text(table)
+        self.last_summary = summary
+        self.last_table = table
+        return log

@@ -1,0 +1,264 @@
+"""Gravity torque and inverse dynamics of the iiwa 7 from the project's MuJoCo model.
+
+The raw joint torque of the iiwa (and of the simulator, which writes the actuator torque with
+the arm's gravity included) is dominated by the arm's own weight. Subtracting the model's
+gravity torque tau_grav(q) leaves a residual that shows the load and the interaction:
+
+    tau_res = tau_raw - tau_grav(q)
+
+The model is ``diffpour/sim/assets/iiwa7.xml`` (one arm with its gripper, base upright). The
+dual-arm arrays follow the dataset schema: robot_state = left q1..q7, right q1..q7, left
+gripper, right gripper (0 open .. 1 closed); joint_torque = left tau1..tau7, right tau1..tau7.
+
+``residual_torque(robot_state, joint_torque)`` is the entry point the dataset uses for
+``torque_representation="residual"``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from diffpour.force.arms import ARMS, N_ARM_JOINTS, arm_joint_slice, gripper_column
+
+ARM_XML = Path(__file__).resolve().parents[1] / "sim" / "assets" / "iiwa7.xml"
+ARM_JOINT_NAMES = tuple(f"A{k}" for k in range(1, N_ARM_JOINTS + 1))
+FINGER_JOINT_NAMES = ("finger_left", "finger_right")
+FLANGE_SITE = "flange"
+TCP_SITE = "tcp"
+FLANGE_BODY = "link_7"
+
+
+@dataclass(frozen=True)
+class Payload:
+    """A point mass rigidly held by the arm, ``offset`` [m] from the flange in flange axes."""
+
+    mass: float
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.mass) or self.mass < 0:
+            raise ValueError(f"payload mass must be a finite value >= 0 [kg], found {self.mass}")
+        if len(self.offset) != 3:
+            raise ValueError(f"payload offset must be (x, y, z) [m], found {self.offset}")
+
+
+def _as_batch(x: np.ndarray, width: int, name: str) -> tuple[np.ndarray, bool]:
+    """(T, width) float64 view of ``x``; also says whether ``x`` was a single row."""
+    x = np.asarray(x, dtype=np.float64)
+    single = x.ndim == 1
+    x = x.reshape(1, -1) if single else x
+    if x.ndim != 2 or x.shape[1] != width:
+        raise ValueError(f"{name} must be ({width},) or (T, {width}), found shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name} contains NaN or Inf")
+    return x, single
+
+
+class ArmModel:
+    """One iiwa 7 (+ gripper): gravity torque, inverse dynamics, point Jacobians.
+
+    ``payload`` adds a point mass at the flange (e.g. a held container); ``base_quat`` (w, x,
+    y, z) is the orientation of the arm's base in the world, for arms not mounted upright.
+    """
+
+    def __init__(self, xml_path: str | Path | None = None, payload: Payload | None = None,
+                 base_quat=(1.0, 0.0, 0.0, 0.0)):
+        self.xml_path = Path(xml_path) if xml_path is not None else ARM_XML
+        if not self.xml_path.is_file():
+            raise FileNotFoundError(f"arm model {self.xml_path} does not exist")
+        spec = mujoco.MjSpec.from_file(str(self.xml_path))
+        self.payload = payload
+        if payload is not None and payload.mass > 0:
+            flange = spec.site(FLANGE_SITE)
+            if flange is None:
+                raise ValueError(f"{self.xml_path} has no site {FLANGE_SITE!r} for the payload")
+            pos = np.asarray(flange.pos, dtype=np.float64) + np.asarray(payload.offset)
+            spec.body(FLANGE_BODY).add_body(
+                name="payload", pos=pos.tolist(), mass=float(payload.mass),
+                ipos=[0.0, 0.0, 0.0], iquat=[1.0, 0.0, 0.0, 0.0], inertia=[1e-7, 1e-7, 1e-7],
+                explicitinertial=True)
+        self.model = spec.compile()
+        # The model's own gravity compensation and constraints (joint friction, the finger
+        # coupling) are servo details of the simulator, not rigid-body dynamics.
+        self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+        gravity_world = np.array(self.model.opt.gravity, dtype=np.float64)
+        self.gravity = float(np.linalg.norm(gravity_world))
+        rotation = np.zeros(9)
+        mujoco.mju_quat2Mat(rotation, np.asarray(base_quat, dtype=np.float64)
+                            / np.linalg.norm(base_quat))
+        # gravity as seen from the arm's base frame
+        self.model.opt.gravity[:] = rotation.reshape(3, 3).T @ gravity_world
+        self.data = mujoco.MjData(self.model)
+        self.qpos_ids = self._joint_addresses(ARM_JOINT_NAMES, self.model.jnt_qposadr)
+        self.dof_ids = self._joint_addresses(ARM_JOINT_NAMES, self.model.jnt_dofadr)
+        self.finger_qpos_ids = self._joint_addresses(FINGER_JOINT_NAMES, self.model.jnt_qposadr,
+                                                     required=False)
+        self.finger_travel = np.array(
+            [self.model.joint(n).range[1] for n in FINGER_JOINT_NAMES
+             if self._has_joint(n)], dtype=np.float64)
+        self.flange_site = self.model.site(FLANGE_SITE).id
+        self.tcp_offset = self._tcp_offset()
+
+    def _has_joint(self, name: str) -> bool:
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name) >= 0
+
+    def _joint_addresses(self, names, table, required: bool = True) -> np.ndarray:
+        missing = [n for n in names if not self._has_joint(n)]
+        if missing and required:
+            raise ValueError(f"arm model {self.xml_path} lacks joints {missing}")
+        return np.array([table[self.model.joint(n).id] for n in names if self._has_joint(n)],
+                        dtype=np.int64)
+
+    def _tcp_offset(self) -> np.ndarray:
+        """TCP position in flange axes (where a grasped object sits), zero if no TCP site."""
+        if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE) < 0:
+            return np.zeros(3)
+        self._set_state(np.zeros(N_ARM_JOINTS), None)
+        mujoco.mj_kinematics(self.model, self.data)
+        flange_rot = self.data.site_xmat[self.flange_site].reshape(3, 3)
+        delta = self.data.site(TCP_SITE).xpos - self.data.site_xpos[self.flange_site]
+        return flange_rot.T @ delta
+
+    def _set_state(self, q: np.ndarray, gripper: float | None, qvel=None, qacc=None) -> None:
+        self.data.qpos[self.qpos_ids] = q
+        if len(self.finger_qpos_ids):
+            closed = 0.0 if gripper is None else float(np.clip(gripper, 0.0, 1.0))
+            self.data.qpos[self.finger_qpos_ids] = closed * self.finger_travel
+        self.data.qvel[:] = 0.0
+        self.data.qacc[:] = 0.0
+        if qvel is not None:
+            self.data.qvel[self.dof_ids] = qvel
+        if qacc is not None:
+            self.data.qacc[self.dof_ids] = qacc
+
+    def gravity_torque(self, q: np.ndarray, gripper: np.ndarray | None = None) -> np.ndarray:
+        """tau_grav(q) [Nm]: the joint torque that holds the arm still; q (7,) or (T, 7)."""
+        q, single = _as_batch(q, N_ARM_JOINTS, "q")
+        grip = self._gripper_batch(gripper, len(q))
+        out = np.empty_like(q)
+        for t in range(len(q)):
+            self._set_state(q[t], grip[t])
+            mujoco.mj_forward(self.model, self.data)
+            out[t] = self.data.qfrc_bias[self.dof_ids]
+        return out[0] if single else out
+
+    def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
+                         gripper: np.ndarray | None = None) -> np.ndarray:
+        """M(q) qdd + C(q, qd) qd + g(q) + joint damping [Nm]; arrays (7,) or (T, 7)."""
+        q, single = _as_batch(q, N_ARM_JOINTS, "q")
+        qd, _ = _as_batch(qd, N_ARM_JOINTS, "qd")
+        qdd, _ = _as_batch(qdd, N_ARM_JOINTS, "qdd")
+        if not len(q) == len(qd) == len(qdd):
+            raise ValueError(f"q, qd, qdd must have the same length, found {len(q)}, {len(qd)}, "
+                             f"{len(qdd)}")
+        grip = self._gripper_batch(gripper, len(q))
+        out = np.empty_like(q)
+        for t in range(len(q)):
+            self._set_state(q[t], grip[t], qd[t], qdd[t])
+            mujoco.mj_inverse(self.model, self.data)
+            out[t] = self.data.qfrc_inverse[self.dof_ids]
+        return out[0] if single else out
+
+    def point_jacobians(self, q: np.ndarray, offset=None):
+        """Translational and rotational Jacobians (3, 7) of a point ``offset`` [m] from the
+        flange (flange axes; default the TCP), and the point's position in the base frame."""
+        q, _ = _as_batch(q, N_ARM_JOINTS, "q")
+        self._set_state(q[0], None)
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        offset = self.tcp_offset if offset is None else np.asarray(offset, dtype=np.float64)
+        flange_rot = self.data.site_xmat[self.flange_site].reshape(3, 3)
+        point = self.data.site_xpos[self.flange_site] + flange_rot @ offset
+        jacp = np.zeros((3, self.model.nv))
+        jacr = np.zeros((3, self.model.nv))
+        mujoco.mj_jac(self.model, self.data, jacp, jacr, point, self.model.site_bodyid[
+            self.flange_site])
+        return jacp[:, self.dof_ids], jacr[:, self.dof_ids], point.copy()
+
+    def _gripper_batch(self, gripper, n: int) -> np.ndarray:
+        if gripper is None:
+            return np.zeros(n)
+        grip = np.broadcast_to(np.asarray(gripper, dtype=np.float64).reshape(-1), (n,))
+        return grip
+
+
+class DualArmModel:
+    """The two arms of the workcell, each an :class:`ArmModel` (both upright by default)."""
+
+    def __init__(self, xml_path: str | Path | None = None,
+                 payloads: dict[str, Payload] | None = None, base_quats: dict | None = None):
+        payloads = payloads or {}
+        base_quats = base_quats or {}
+        unknown = sorted((set(payloads) | set(base_quats)) - set(ARMS))
+        if unknown:
+            raise ValueError(f"unknown arms {unknown}; expected {ARMS}")
+        self.arms = {arm: ArmModel(xml_path, payloads.get(arm),
+                                   base_quats.get(arm, (1.0, 0.0, 0.0, 0.0)))
+                     for arm in ARMS}
+
+    def gravity_torque(self, robot_state: np.ndarray) -> np.ndarray:
+        """tau_grav (T, 14) for robot_state (T, 16) (grippers used) or joint positions (T, 14)."""
+        state, single = _robot_state_batch(robot_state)
+        out = np.empty((len(state), 2 * N_ARM_JOINTS))
+        for arm, model in self.arms.items():
+            grip = state[:, gripper_column(arm)] if state.shape[1] == 16 else None
+            out[:, arm_joint_slice(arm)] = model.gravity_torque(state[:, arm_joint_slice(arm)],
+                                                                grip)
+        return out[0] if single else out
+
+    def inverse_dynamics(self, robot_state: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
+        """Full inverse dynamics (T, 14) of one episode; velocities and accelerations are
+        finite differences of the joint positions over ``timestamps``."""
+        state, _ = _robot_state_batch(robot_state)
+        t = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+        if len(t) != len(state):
+            raise ValueError(f"timestamps has {len(t)} steps, robot_state {len(state)}")
+        if len(t) < 3:
+            raise ValueError(f"inverse dynamics needs at least 3 steps, found {len(t)}")
+        out = np.empty((len(state), 2 * N_ARM_JOINTS))
+        for arm, model in self.arms.items():
+            q = state[:, arm_joint_slice(arm)]
+            qd = np.gradient(q, t, axis=0)
+            qdd = np.gradient(qd, t, axis=0)
+            grip = state[:, gripper_column(arm)] if state.shape[1] == 16 else None
+            out[:, arm_joint_slice(arm)] = model.inverse_dynamics(q, qd, qdd, grip)
+        return out
+
+
+def _robot_state_batch(robot_state: np.ndarray) -> tuple[np.ndarray, bool]:
+    state = np.asarray(robot_state, dtype=np.float64)
+    single = state.ndim == 1
+    state = state.reshape(1, -1) if single else state
+    if state.ndim != 2 or state.shape[1] not in (14, 16):
+        raise ValueError("robot_state must be (T, 16) [left q1..q7, right q1..q7, grippers] or "
+                         f"(T, 14) joint positions, found shape {np.shape(robot_state)}")
+    if not np.all(np.isfinite(state)):
+        raise ValueError("robot_state contains NaN or Inf")
+    return state, single
+
+
+@lru_cache(maxsize=1)
+def default_model() -> DualArmModel:
+    """The dual-arm model from the project's iiwa7.xml (built once per process)."""
+    return DualArmModel()
+
+
+def residual_torque(robot_state: np.ndarray, joint_torque: np.ndarray,
+                    model: DualArmModel | None = None) -> np.ndarray:
+    """tau_raw - tau_grav(q) for every step: robot_state (T, 16) or (T, 14), joint_torque
+    (T, 14) -> (T, 14) in joint_torque's float dtype (float32 stays float32)."""
+    torque = np.asarray(joint_torque)
+    if torque.ndim != 2 or torque.shape[1] != 2 * N_ARM_JOINTS:
+        raise ValueError(f"joint_torque must be (T, 14), found shape {torque.shape}")
+    state = np.asarray(robot_state)
+    if state.ndim != 2 or len(state) != len(torque):
+        raise ValueError(f"robot_state must be (T, 16) with T = {len(torque)} like "
+                         f"joint_torque, found shape {state.shape}")
+    model = model or default_model()
+    dtype = torque.dtype if np.issubdtype(torque.dtype, np.floating) else np.float64
+    return (torque.astype(np.float64) - model.gravity_torque(state)).astype(dtype)

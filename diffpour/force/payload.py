@@ -1,0 +1,127 @@
+"""Held mass from the residual joint torque through the arm Jacobian (no black-box wrench).
+
+A mass m held at a point p (the TCP by default) needs the joint torque J_p(q)^T [0, 0, m g]
+on top of the arm's own gravity torque, so with tau_res = tau_raw - tau_grav(q)
+
+    tau_res ~= m * g * J_p(q)[z, :]^T                               (mode "point")
+
+is linear in m and solved by least squares over the joints (and over a window of steps).
+When the centre of mass is not at p (a tilted container, grains sliding), the weight also
+exerts a moment c x [0, 0, -m g] about p; with theta = [m, m c_x, m c_y] (c horizontal, base
+frame)
+
+    tau_res ~= g * (m J_p[z] - m c_x J_r[y] + m c_y J_r[x])^T       (mode "free_com")
+
+is still linear, and the lever arm that defeats the wrench-based estimate (thesis section
+5.2) is estimated instead of ignored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from diffpour.force.arms import N_ARM_JOINTS, arm_joint_slice, gripper_column
+from diffpour.force.gravity import ArmModel, DualArmModel, default_model
+
+MODES = ("point", "free_com")
+
+
+@dataclass
+class PayloadEstimate:
+    """Per-step least-squares payload; NaN where the configuration cannot see the mass."""
+
+    mass: np.ndarray  # (T,) [kg]
+    com_offset: np.ndarray | None  # (T, 2) horizontal offset [m] of the COM (free_com only)
+    sensitivity: np.ndarray  # (T,) |d tau / d m| [Nm/kg] of the window: how well m is seen
+
+
+def payload_regressor(arm_model: ArmModel, q: np.ndarray, mode: str = "point",
+                      offset=None) -> np.ndarray:
+    """Regressor A (T, 7, k) with tau_res[t] ~= A[t] @ theta; k = 1 (point) or 3 (free_com)."""
+    if mode not in MODES:
+        raise ValueError(f"payload mode must be one of {MODES}, found {mode!r}")
+    q = np.asarray(q, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
+    g = arm_model.gravity
+    columns = 1 if mode == "point" else 3
+    regressor = np.empty((len(q), N_ARM_JOINTS, columns))
+    for t in range(len(q)):
+        jacp, jacr, _ = arm_model.point_jacobians(q[t], offset)
+        regressor[t, :, 0] = g * jacp[2]
+        if mode == "free_com":
+            regressor[t, :, 1] = -g * jacr[1]
+            regressor[t, :, 2] = g * jacr[0]
+    return regressor
+
+
+def estimate_payload(residual: np.ndarray, q: np.ndarray, arm_model: ArmModel | None = None,
+                     mode: str = "point", offset=None, window: int = 1, joints=None,
+                     min_sensitivity: float = 0.5) -> PayloadEstimate:
+    """Least-squares held mass per step from one arm's residual torque (T, 7).
+
+    ``window`` steps centred on each step are solved together (configurations differ, so
+    more of the COM is observable); ``joints`` (1-based) restricts the equations to some
+    joints; steps whose mass sensitivity ||d tau / d m|| is below ``min_sensitivity`` [Nm/kg]
+    give NaN instead of a guess.
+    """
+    residual = np.asarray(residual, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
+    q = np.asarray(q, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
+    if len(residual) != len(q):
+        raise ValueError(f"residual has {len(residual)} steps, q has {len(q)}")
+    arm_model = arm_model or default_model().arms["left"]
+    regressor = payload_regressor(arm_model, q, mode, offset)
+    if joints is not None:
+        rows = [int(j) - 1 for j in joints]
+        if any(not 0 <= r < N_ARM_JOINTS for r in rows):
+            raise ValueError(f"joints must be 1-based in 1..7, found {list(joints)}")
+        regressor, residual = regressor[:, rows], residual[:, rows]
+    # normal equations per step, summed over the window with cumulative sums
+    normal = np.einsum("tjk,tjl->tkl", regressor, regressor)
+    rhs = np.einsum("tjk,tj->tk", regressor, residual)
+    normal_w = _window_sum(normal, window)
+    rhs_w = _window_sum(rhs, window)
+    count = _window_sum(np.ones(len(q)), window)
+    sensitivity = np.sqrt(normal_w[:, 0, 0] / count)
+    theta = np.full(rhs_w.shape, np.nan)
+    ok = sensitivity >= min_sensitivity
+    if mode == "free_com":
+        ok &= np.linalg.cond(normal_w) < 1e8
+    if np.any(ok):
+        theta[ok] = np.linalg.solve(normal_w[ok], rhs_w[ok][..., None])[..., 0]
+    mass = theta[:, 0]
+    com = None
+    if mode == "free_com":
+        with np.errstate(divide="ignore", invalid="ignore"):
+            com = theta[:, 1:3] / mass[:, None]
+    return PayloadEstimate(mass, com, sensitivity)
+
+
+def _window_sum(x: np.ndarray, window: int) -> np.ndarray:
+    """Sum of ``window`` steps centred on each step (shorter at the ends)."""
+    window = max(int(window), 1)
+    if window == 1:
+        return x.copy()
+    csum = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
+    half = window // 2
+    idx = np.arange(len(x))
+    lo = np.clip(idx - half, 0, len(x))
+    hi = np.clip(idx - half + window, 0, len(x))
+    return csum[hi] - csum[lo]
+
+
+def estimate_held_mass(robot_state: np.ndarray, joint_torque: np.ndarray, arm: str = "left",
+                       model: DualArmModel | None = None, **kwargs) -> PayloadEstimate:
+    """Payload of one arm straight from dataset arrays: robot_state (T, 16), joint_torque
+    (T, 14). Keyword arguments go to :func:`estimate_payload`."""
+    model = model or default_model()
+    state = np.asarray(robot_state, dtype=np.float64)
+    torque = np.asarray(joint_torque, dtype=np.float64)
+    if state.ndim != 2 or state.shape[1] != 16 or torque.shape != (len(state), 14):
+        raise ValueError(f"robot_state must be (T, 16) and joint_torque (T, 14), found "
+                         f"{state.shape} and {torque.shape}")
+    arm_model = model.arms[arm]
+    q = state[:, arm_joint_slice(arm)]
+    tau_grav = arm_model.gravity_torque(q, state[:, gripper_column(arm)])
+    residual = torque[:, arm_joint_slice(arm)] - tau_grav
+    return estimate_payload(residual, q, arm_model, **kwargs)

@@ -1,0 +1,291 @@
+"""Turn one rosbag2 recording into one kuka_pouring episode (arrays on the target clock)."""
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from diffpour.real_world.bag_reader import (
+    FLOAT64,
+    FLOAT64_MULTI_ARRAY,
+    JOINT_STATE,
+    WRENCH_STAMPED,
+    BagConfigError,
+    BagContentError,
+    BagFile,
+    TopicSamples,
+)
+from diffpour.real_world.conversion_spec import ARM_JOINTS, ConversionSpec, GripperSpec
+from diffpour.real_world.image_decode import IMAGE_MSGTYPES, decode_image
+from diffpour.real_world.sync import nearest_indices, previous_indices, target_clock
+
+GRIPPER_TYPES = (FLOAT64, JOINT_STATE)
+COMMANDED_TYPES = (JOINT_STATE, FLOAT64_MULTI_ARRAY)
+
+
+@dataclass
+class Episode:
+    """One converted bag: dataset arrays of equal length plus how the action was made."""
+
+    data: dict[str, np.ndarray]
+    action_source: str
+    start_time_ns: int
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.data["timestamp"])
+
+
+def expected_topic_types(spec: ConversionSpec) -> dict[str, tuple[str, tuple[str, ...]]]:
+    """Required topic → (the config field naming it, accepted message types)."""
+    expected: dict[str, tuple[str, tuple[str, ...]]] = {}
+    for topic in spec.joint_state_topics:
+        expected[topic] = ("joint_states.topics", (JOINT_STATE,))
+    for key, topic in spec.cameras.items():
+        expected[topic] = (f"cameras.{key}", IMAGE_MSGTYPES)
+    expected[spec.left_gripper.topic] = ("grippers.left.topic", GRIPPER_TYPES)
+    expected[spec.right_gripper.topic] = ("grippers.right.topic", GRIPPER_TYPES)
+    for side, topic in zip(("left", "right"), spec.wrench_topics, strict=False):
+        expected[topic] = (f"wrench.{side}", (WRENCH_STAMPED,))
+    for topic in spec.external_torque_topics:
+        expected[topic] = ("external_torque.topics", (JOINT_STATE,))
+    if spec.action_source == "commanded":
+        for topic in spec.commanded_topics:
+            expected[topic] = ("commanded.topics", COMMANDED_TYPES)
+    return expected
+
+
+def check_topics(bag: Path, topics: dict[str, str | None], spec: ConversionSpec) -> bool:
+    """Raise BagConfigError listing every configured topic the bag lacks or types differently.
+
+    Returns whether the bag's action comes from commanded joint positions.
+    """
+    problems = []
+    for topic, (key, accepted) in expected_topic_types(spec).items():
+        if topic not in topics:
+            problems.append(f"{key}: topic {topic} not in the bag")
+        elif topics[topic] not in accepted:
+            problems.append(
+                f"{key}: topic {topic} has type {topics[topic]}, expected one of {list(accepted)}"
+            )
+    use_commanded = spec.action_source == "commanded"
+    if spec.action_source == "auto" and spec.commanded_topics:
+        use_commanded = all(topics.get(topic) in COMMANDED_TYPES for topic in spec.commanded_topics)
+    if problems:
+        raise BagConfigError(
+            f"bag {bag}: " + "; ".join(problems) + f". The bag has topics: {_listing(topics)}"
+        )
+    return use_commanded
+
+
+def _listing(topics: dict[str, str | None]) -> str:
+    return ", ".join(f"{name} [{msgtype}]" for name, msgtype in sorted(topics.items()))
+
+
+def read_episode(bag: Path, spec: ConversionSpec) -> Episode:
+    """Read, align and decode one bag.
+
+    Raises BagConfigError when the config does not fit the bag, and BagContentError or
+    SyncGapError (or a reader error) when this bag cannot become an episode.
+    """
+    with BagFile(bag) as bag_file:
+        use_commanded = check_topics(bag, bag_file.topics, spec)
+        lowdim_topics = [
+            *spec.joint_state_topics,
+            spec.left_gripper.topic,
+            spec.right_gripper.topic,
+            *spec.wrench_topics,
+            *spec.external_torque_topics,
+            *(spec.commanded_topics if use_commanded else ()),
+        ]
+        samples = bag_file.read_topics([*lowdim_topics, *spec.cameras.values()])
+        clocked = [t for t in lowdim_topics + list(spec.cameras.values())]
+        if spec.gripper_hold:
+            held = {spec.left_gripper.topic, spec.right_gripper.topic}
+            clocked = [t for t in clocked if t not in held]
+        ticks = target_clock({t: samples[t].stamps for t in clocked}, spec.rate_hz)
+        if len(ticks) < 2:
+            raise BagContentError(
+                f"the streams overlap for only {len(ticks)} tick(s) at {spec.rate_hz} Hz; "
+                "expected at least 2"
+            )
+        data = _lowdim_fields(bag, spec, samples, ticks, use_commanded)
+        data.update(_camera_frames(bag_file, spec, samples, ticks))
+    for key, values in data.items():
+        if not np.all(np.isfinite(values)):
+            raise BagContentError(f"non-finite values (NaN or Inf) in {key}")
+    action_source = "commanded" if use_commanded else "next_measured"
+    return Episode(data=data, action_source=action_source, start_time_ns=int(ticks[0]))
+
+
+def _lowdim_fields(
+    bag: Path,
+    spec: ConversionSpec,
+    samples: dict[str, TopicSamples],
+    ticks: np.ndarray,
+    use_commanded: bool,
+) -> dict[str, np.ndarray]:
+    gap = spec.max_gap_s
+    joint_samples = [samples[t] for t in spec.joint_state_topics]
+    positions = _gather_joints(bag, "joint_states", joint_samples, spec, "position", ticks)
+    torques = _gather_joints(bag, "joint_states", joint_samples, spec, "effort", ticks)
+    grippers = np.stack(
+        [
+            _gripper_values(spec, gripper, samples[gripper.topic], ticks)
+            for gripper in (spec.left_gripper, spec.right_gripper)
+        ],
+        axis=1,
+    )
+    robot_state = np.concatenate([positions, grippers], axis=1)
+    if use_commanded:
+        commanded = _commanded_positions(bag, spec, samples, ticks)
+        action = np.concatenate([commanded, grippers], axis=1)
+    else:
+        # Without recorded commands the target of step t is where the robot is at t + 1.
+        action = np.concatenate([robot_state[1:], robot_state[-1:]], axis=0)
+    data = {
+        "robot_state": robot_state.astype(np.float32),
+        "joint_torque": torques.astype(np.float32),
+        "action": action.astype(np.float32),
+        "timestamp": ticks.astype(np.float64) / 1e9,
+    }
+    if spec.wrench_topics:
+        wrenches = [
+            samples[topic].fields["wrench"][
+                nearest_indices(samples[topic].stamps, ticks, gap, topic)
+            ]
+            for topic in spec.wrench_topics
+        ]
+        data["ee_wrench"] = np.concatenate(wrenches, axis=1).astype(np.float32)
+    if spec.external_torque_topics:
+        external = [samples[t] for t in spec.external_torque_topics]
+        data["external_torque"] = _gather_joints(
+            bag, "external_torque", external, spec, "effort", ticks
+        ).astype(np.float32)
+    return data
+
+
+def _gather_joints(
+    bag: Path,
+    role: str,
+    topic_samples: Sequence[TopicSamples],
+    spec: ConversionSpec,
+    field: str,
+    ticks: np.ndarray,
+) -> np.ndarray:
+    """Values of ``field`` for the 14 configured joints, found by name across the topics."""
+    names = spec.joint_names
+    columns: dict[str, tuple[TopicSamples, int]] = {}
+    for samples in topic_samples:
+        for column, name in enumerate(samples.names):
+            if name in names:
+                if name in columns:
+                    raise BagConfigError(
+                        f"bag {bag}: {role}: joint {name!r} is published on both "
+                        f"{columns[name][0].topic} and {samples.topic}"
+                    )
+                columns[name] = (samples, column)
+    missing = [name for name in names if name not in columns]
+    if missing:
+        found = {s.topic: list(s.names) for s in topic_samples}
+        raise BagConfigError(
+            f"bag {bag}: {role}: joint names {missing} not found. Expected left "
+            f"{list(spec.left_joint_names)} and right {list(spec.right_joint_names)}; "
+            f"found {found}"
+        )
+    out = np.empty((len(ticks), len(names)), dtype=np.float64)
+    for samples in topic_samples:
+        used = [(j, columns[n][1]) for j, n in enumerate(names) if columns[n][0] is samples]
+        if not used:
+            continue
+        values = samples.fields[field]
+        if values.shape[1] != len(samples.names):
+            raise BagContentError(
+                f"{samples.topic}: {field} has {values.shape[1]} values per message for "
+                f"{len(samples.names)} joint names"
+            )
+        rows = nearest_indices(samples.stamps, ticks, spec.max_gap_s, samples.topic)
+        for out_column, column in used:
+            out[:, out_column] = values[rows, column]
+    return out
+
+
+def _gripper_values(
+    spec: ConversionSpec, gripper: GripperSpec, samples: TopicSamples, ticks: np.ndarray
+) -> np.ndarray:
+    """Gripper command per tick, mapped to 0 (open) .. 1 (closed)."""
+    if samples.msgtype == JOINT_STATE:
+        column = 0
+        if gripper.joint_name is not None:
+            if gripper.joint_name not in samples.names:
+                raise BagConfigError(
+                    f"{samples.topic}: gripper joint {gripper.joint_name!r} not found; "
+                    f"found {list(samples.names)}"
+                )
+            column = samples.names.index(gripper.joint_name)
+        positions = samples.fields["position"]
+        if positions.shape[1] <= column:
+            raise BagContentError(f"{samples.topic}: gripper JointState carries no position")
+        raw = positions[:, column]
+    else:
+        raw = samples.fields["data"][:, 0]
+    select = previous_indices if spec.gripper_hold else nearest_indices
+    gap = None if spec.gripper_hold else spec.max_gap_s
+    values = raw[select(samples.stamps, ticks, gap, samples.topic)]
+    span = spec.gripper_closed_value - spec.gripper_open_value
+    return (values - spec.gripper_open_value) / span
+
+
+def _commanded_positions(
+    bag: Path, spec: ConversionSpec, samples: dict[str, TopicSamples], ticks: np.ndarray
+) -> np.ndarray:
+    topic_samples = [samples[t] for t in spec.commanded_topics]
+    if all(s.msgtype == JOINT_STATE for s in topic_samples):
+        return _gather_joints(bag, "commanded", topic_samples, spec, "position", ticks)
+    if not all(s.msgtype == FLOAT64_MULTI_ARRAY for s in topic_samples):
+        raise BagConfigError(
+            f"bag {bag}: commanded.topics: mix JointState and Float64MultiArray topics, found "
+            f"{[(s.topic, s.msgtype) for s in topic_samples]}"
+        )
+    width = 2 * ARM_JOINTS // len(topic_samples)
+    parts = []
+    for s in topic_samples:
+        values = s.fields["data"]
+        if len(topic_samples) > 2 or values.shape[1] != width:
+            raise BagConfigError(
+                f"bag {bag}: commanded.topics: {s.topic} carries {values.shape[1]} values; "
+                f"expected {2 * ARM_JOINTS} on one topic or {ARM_JOINTS} on each of two"
+            )
+        parts.append(values[nearest_indices(s.stamps, ticks, spec.max_gap_s, s.topic)])
+    return np.concatenate(parts, axis=1)
+
+
+def _camera_frames(
+    bag_file: BagFile, spec: ConversionSpec, samples: dict[str, TopicSamples], ticks: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Decode only the frames nearest to the ticks, in one more pass over the image topics."""
+    height, width = spec.image_size
+    frames = {key: np.zeros((len(ticks), height, width, 3), np.uint8) for key in spec.cameras}
+    filled = {key: np.zeros(len(ticks), bool) for key in spec.cameras}
+    # (topic, message key) → every (camera, tick) that shows this frame
+    wanted: dict[tuple[str, tuple[int, int]], list[tuple[str, int]]] = {}
+    for key, topic in spec.cameras.items():
+        rows = nearest_indices(samples[topic].stamps, ticks, spec.max_gap_s, topic)
+        for tick, row in enumerate(rows):
+            wanted.setdefault((topic, samples[topic].keys[row]), []).append((key, tick))
+    for topic, msgtype, message_key, msg in bag_file.iter_messages(set(spec.cameras.values())):
+        targets = wanted.get((topic, message_key))
+        if not targets:
+            continue
+        image = decode_image(msg, msgtype, (height, width))
+        for key, tick in targets:
+            frames[key][tick] = image
+            filled[key][tick] = True
+    for key, done in filled.items():
+        if not done.all():
+            raise BagContentError(
+                f"{spec.cameras[key]}: {int((~done).sum())} selected frames were not found "
+                "when the bag was read again"
+            )
+    return frames

@@ -1,0 +1,79 @@
+"""Config helpers shared by train.py, eval.py and the workspaces."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+
+def _to_plain(value: Any) -> Any:
+    if isinstance(value, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
+def select_shape_meta(task_shape_meta: Mapping, obs_keys: Sequence[str]) -> dict:
+    """The task's shape_meta restricted to the observation keys of an obs variant.
+
+    This is the only place where a variant meets a task: the dataset, the policy and
+    the env runner all receive the result (``${shape_meta}`` in the configs).
+    """
+    task_shape_meta = _to_plain(task_shape_meta)
+    obs_keys = list(_to_plain(obs_keys))
+    available = list(task_shape_meta.get("obs", {}))
+    unknown = [key for key in obs_keys if key not in available]
+    if unknown:
+        raise ValueError(
+            f"obs.keys asks for {unknown}, which the task's shape_meta does not provide; "
+            f"available observation keys: {available}"
+        )
+    if len(set(obs_keys)) != len(obs_keys):
+        raise ValueError(f"obs.keys lists a key twice: {obs_keys}")
+    if not obs_keys:
+        raise ValueError("obs.keys is empty; pick at least one of: " + ", ".join(available))
+    if "action" not in task_shape_meta:
+        raise ValueError("the task's shape_meta has no 'action' entry")
+    return {
+        "obs": {key: task_shape_meta["obs"][key] for key in available if key in obs_keys},
+        "action": task_shape_meta["action"],
+    }
+
+
+def checkpoint_run_dir(checkpoint: str) -> str:
+    """The run directory of ``<run>/checkpoints/<name>.ckpt`` (else the file's folder)."""
+    parent = Path(checkpoint).parent
+    return str(parent.parent if parent.name == "checkpoints" else parent)
+
+
+def register_resolvers() -> None:
+    """Make the resolvers of the configs available to OmegaConf (idempotent)."""
+    OmegaConf.register_new_resolver("select_shape_meta", select_shape_meta, replace=True)
+    OmegaConf.register_new_resolver("checkpoint_run_dir", checkpoint_run_dir, replace=True)
+
+
+def check_obs_variant(cfg: DictConfig) -> None:
+    """Fail early, naming task and variant, when the variant asks for a missing key."""
+    try:
+        select_shape_meta(cfg.task.shape_meta, cfg.obs.keys)
+    except ValueError as exc:
+        raise ValueError(
+            f"obs variant '{cfg.obs.get('name', '?')}' does not fit task "
+            f"'{cfg.task.get('name', '?')}': {exc}"
+        ) from None
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` → CUDA when available, else CPU; anything else is passed to torch."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"training.device={name!r}, but CUDA is not available here; use 'auto'")
+    return device
+
+
+register_resolvers()

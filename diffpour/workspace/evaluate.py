@@ -1,0 +1,126 @@
+"""Evaluate a checkpoint with the policy and task of its own stored config.
+
+eval.py composes the training config only to parse and check the overrides a user gives;
+those overrides (and nothing else from the current config files) are applied on top of the
+config stored in the checkpoint, so a checkpoint evaluates as it was trained.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import hydra
+import torch
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from omegaconf import DictConfig, OmegaConf
+
+from diffpour.common.checkpoint import load_checkpoint
+from diffpour.workspace.base_workspace import config_from_checkpoint
+from diffpour.workspace.config_util import check_obs_variant, resolve_device
+from diffpour.workspace.train_diffusion_unet_hybrid_workspace import load_policy
+
+EVAL_LOG = "eval_log.json"
+EVAL_CONFIG = "eval_config.yaml"
+# Keys of conf/eval.yaml itself; every other override changes the checkpoint's config.
+EVAL_KEYS = frozenset({"checkpoint", "output_dir", "use_ema", "device"})
+SWAPPABLE_GROUPS = ("task", "obs")
+
+
+def apply_overrides(train_cfg: DictConfig, composed: DictConfig, overrides: list[str]) -> list[str]:
+    """Apply the user's overrides, as ``composed`` resolved them, to ``train_cfg`` in place.
+
+    Returns the overrides applied. Config groups (``task=...``, ``obs=...``) replace the
+    whole node; ``+experiment=...`` is refused because it changes many keys at once.
+    """
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    applied = []
+    # Whole groups first so that a key override inside them (task.dataset_path=...) wins.
+    parsed.sort(key=lambda o: o.key_or_group not in SWAPPABLE_GROUPS)
+    for override in parsed:
+        key = override.key_or_group
+        if key in EVAL_KEYS or key.startswith("hydra"):
+            continue
+        if key == "experiment":
+            raise ValueError(
+                "eval.py evaluates a checkpoint with its own config; +experiment=... would "
+                "change many keys at once. Override single keys instead "
+                "(e.g. policy.num_inference_steps=10)."
+            )
+        if override.is_delete():
+            OmegaConf.update(train_cfg, key, None, force_add=True)
+        elif key in SWAPPABLE_GROUPS:
+            node = OmegaConf.to_container(composed[key], resolve=False)
+            OmegaConf.update(train_cfg, key, node, merge=False, force_add=True)
+        else:
+            value = OmegaConf.select(composed, key)
+            if isinstance(value, DictConfig):
+                value = OmegaConf.to_container(value, resolve=False)
+            OmegaConf.update(train_cfg, key, value, merge=False, force_add=True)
+        applied.append(override.input_line)
+    return applied
+
+
+def _shape_summary(shape_meta: DictConfig | dict) -> dict[str, Any]:
+    meta = OmegaConf.to_container(shape_meta, resolve=True) if isinstance(
+        shape_meta, DictConfig
+    ) else shape_meta
+    summary = {key: list(value["shape"]) for key, value in meta["obs"].items()}
+    summary["action"] = list(meta["action"]["shape"])
+    return summary
+
+
+def check_fits(trained_cfg: DictConfig, cfg: DictConfig, applied: list[str], source: str) -> None:
+    """Refuse overrides that give the policy other observations or actions than it learnt."""
+    check_obs_variant(cfg)
+    trained = _shape_summary(trained_cfg.shape_meta)
+    requested = _shape_summary(cfg.shape_meta)
+    if trained != requested:
+        raise ValueError(
+            f"{source} was trained with obs={trained_cfg.obs.name} on task "
+            f"{trained_cfg.task.name} (observation and action shapes {trained}); the "
+            f"overrides {applied} ask for {requested}. A policy is evaluated on the "
+            "observations it was trained on: drop those overrides or pick a checkpoint of "
+            "that variant."
+        )
+
+
+def evaluate(eval_cfg: DictConfig, overrides: list[str]) -> dict[str, Any]:
+    """Run the task's evaluation for ``eval_cfg.checkpoint``; write and return the log."""
+    checkpoint_path = Path(eval_cfg.checkpoint)
+    source = f"checkpoint {checkpoint_path}"
+    checkpoint = load_checkpoint(checkpoint_path)
+    trained_cfg = config_from_checkpoint(checkpoint, resolved=True)
+    cfg = config_from_checkpoint(checkpoint)
+    applied = apply_overrides(cfg, eval_cfg, overrides)
+    check_fits(trained_cfg, cfg, applied, source)
+
+    output_dir = Path(eval_cfg.output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    (output_dir / EVAL_CONFIG).write_text(OmegaConf.to_yaml(cfg, resolve=True), encoding="utf-8")
+
+    device = resolve_device(eval_cfg.device)
+    policy = load_policy(checkpoint, cfg, use_ema=eval_cfg.use_ema, source=source).to(device)
+    runner_cfg = cfg.task.get("eval_runner") or cfg.task.env_runner
+    runner = hydra.utils.instantiate(runner_cfg, output_dir=str(output_dir))
+    torch.manual_seed(int(cfg.training.seed))
+    metrics = runner.run(policy)
+
+    counters = checkpoint.state.get("counters", {})
+    log = {
+        "checkpoint": str(checkpoint_path.resolve()),
+        "epoch": counters.get("epoch"),
+        "global_step": counters.get("global_step"),
+        "use_ema": bool(eval_cfg.use_ema),
+        "task": cfg.task.name,
+        "obs": cfg.obs.name,
+        "overrides": applied,
+        "runner": runner_cfg._target_,
+        "metrics": metrics,
+    }
+    tmp = output_dir / (EVAL_LOG + ".tmp")
+    tmp.write_text(json.dumps(log, indent=2), encoding="utf-8")
+    os.replace(tmp, output_dir / EVAL_LOG)
+    return log

@@ -1,0 +1,358 @@
+"""Training loop of the hybrid image diffusion policy: EMA, AdamW, cosine LR, checkpoints."""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import random
+from typing import Any
+
+import hydra
+import numpy as np
+import torch
+import tqdm
+from diffusers.optimization import get_scheduler
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader
+
+from diffpour.common.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    TopKCheckpointManager,
+    load_checkpoint,
+    remove_stale_tmp_files,
+)
+from diffpour.common.json_logger import JsonLogger
+from diffpour.common.pytorch_util import dict_apply, to_device
+from diffpour.workspace.base_workspace import (
+    BaseWorkspace,
+    capture_rng_state,
+    restore_rng_state,
+    seed_everything,
+)
+from diffpour.workspace.config_util import check_obs_variant, resolve_device
+
+LOG_FILE = "logs.json.txt"
+WANDB_ID_FILE = "wandb_run_id.txt"
+
+
+def _epoch_seed(seed: int, epoch: int) -> int:
+    """Shuffling seed of one epoch: the order never depends on how the run was split."""
+    return (int(seed) * 1_000_003 + int(epoch)) % (2**63)
+
+
+def _seed_worker(worker_id: int) -> None:
+    # torch seeds each worker from the loader's generator; numpy and python follow it.
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def build_policy(cfg: DictConfig) -> torch.nn.Module:
+    check_obs_variant(cfg)
+    return hydra.utils.instantiate(cfg.policy)
+
+
+class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
+    """``run()`` trains ``cfg.policy`` on ``cfg.task.dataset`` in ``output_dir``."""
+
+    def __init__(self, cfg: DictConfig, output_dir: str | os.PathLike | None = None):
+        super().__init__(cfg, output_dir=output_dir)
+        seed_everything(cfg.training.seed)
+        self.model = build_policy(cfg)
+        self.ema_model = copy.deepcopy(self.model) if cfg.training.use_ema else None
+        self.ema = (
+            hydra.utils.instantiate(cfg.ema, model=self.ema_model)
+            if self.ema_model is not None
+            else None
+        )
+        trainable = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = hydra.utils.instantiate(cfg.optimizer, params=trainable)
+        self.lr_scheduler = None  # built in run(): its length depends on the dataset
+        topk = cfg.checkpoint.topk
+        # Its directory is set in run(), once the run directory is known.
+        self.topk = TopKCheckpointManager(None, topk.monitor_key, mode=topk.mode, k=topk.k)
+        self.epoch = 0
+        self.global_step = 0
+
+    # ----------------------------------------------------------------- checkpoint state
+    def state_dict(self) -> dict[str, Any]:
+        state = {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "counters": {"epoch": self.epoch, "global_step": self.global_step},
+            "topk": self.topk.state_dict(),
+            "rng": capture_rng_state(),
+        }
+        if self.lr_scheduler is not None:
+            state["lr_scheduler"] = self.lr_scheduler.state_dict()
+        if self.ema is not None:
+            state["ema_model"] = self.ema_model.state_dict()
+            state["ema"] = self.ema.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        if self.ema is not None:
+            if "ema_model" not in state:
+                raise CheckpointError("the checkpoint has no EMA weights but training.use_ema=true")
+            self.ema_model.load_state_dict(state["ema_model"])
+            self.ema.load_state_dict(state["ema"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.lr_scheduler is not None and "lr_scheduler" in state:
+            self.lr_scheduler.load_state_dict(state["lr_scheduler"])
+        self.epoch = int(state["counters"]["epoch"])
+        self.global_step = int(state["counters"]["global_step"])
+        self.topk.load_state_dict(state["topk"])
+        restore_rng_state(state["rng"])
+
+    # ----------------------------------------------------------------------- training
+    def _dataloader(self, dataset, cfg_loader: DictConfig, generator: torch.Generator | None):
+        kwargs = OmegaConf.to_container(cfg_loader, resolve=True)
+        if kwargs.get("num_workers", 0) == 0:
+            kwargs["persistent_workers"] = False
+        return DataLoader(
+            dataset, generator=generator, worker_init_fn=_seed_worker, **kwargs
+        )
+
+    def _configure_determinism(self) -> None:
+        if self.cfg.training.deterministic:
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+            torch.use_deterministic_algorithms(True)
+            torch.backends.cudnn.benchmark = False
+
+    def _start_wandb(self):
+        import wandb
+
+        log_cfg = self.cfg.logging
+        id_file = self.output_dir / WANDB_ID_FILE
+        if id_file.is_file():
+            run_id = id_file.read_text().strip()
+        else:
+            run_id = wandb.util.generate_id()
+            id_file.write_text(run_id)
+        return wandb.init(
+            dir=str(self.output_dir),
+            project=log_cfg.project,
+            name=log_cfg.name,
+            tags=list(log_cfg.tags) if log_cfg.tags else None,
+            group=log_cfg.get("group"),
+            mode=log_cfg.mode,
+            config=OmegaConf.to_container(self.cfg, resolve=True),
+            id=run_id,
+            resume="allow",
+        )
+
+    def _resume_if_possible(self) -> bool:
+        latest = self.latest_checkpoint_path
+        if not (self.cfg.training.resume and latest.is_file()):
+            return False
+        checkpoint = load_checkpoint(latest)
+        self.load_state_dict(checkpoint.state)
+        tqdm.tqdm.write(
+            f"Resuming from {latest} (epoch {self.epoch}, global step {self.global_step})"
+        )
+        return True
+
+    @torch.no_grad()
+    def _validation_loss(self, policy, val_loader, device) -> float | None:
+        max_steps = self.cfg.training.max_val_steps
+        losses = []
+        for batch_idx, batch in enumerate(val_loader):
+            if max_steps is not None and batch_idx >= max_steps:
+                break
+            losses.append(policy.compute_loss(to_device(batch, device)).item())
+        return float(np.mean(losses)) if losses else None
+
+    @torch.no_grad()
+    def _sampled_action_mse(self, policy, batch, device) -> float:
+        batch = to_device(batch, device)
+        generator = torch.Generator(device=device).manual_seed(
+            _epoch_seed(self.cfg.training.seed, self.epoch)
+        )
+        result = policy.predict_action(batch["obs"], generator=generator)
+        return torch.nn.functional.mse_loss(result["action_pred"], batch["action"]).item()
+
+    def run(self) -> dict[str, Any]:
+        cfg = self.cfg
+        self._configure_determinism()
+        device = resolve_device(cfg.training.device)
+        self.topk.save_dir = self.checkpoint_dir
+        self.write_config()
+        remove_stale_tmp_files(self.checkpoint_dir)
+
+        # The dataset checks the store against shape_meta before anything trains.
+        dataset = hydra.utils.instantiate(cfg.task.dataset)
+        val_dataset = dataset.get_validation_dataset()
+        loader_generator = torch.Generator()
+        train_loader = self._dataloader(dataset, cfg.dataloader, loader_generator)
+        val_loader = self._dataloader(val_dataset, cfg.val_dataloader, None)
+        if len(train_loader) == 0:
+            raise ValueError(
+                f"{cfg.task.dataset_path}: no training windows (dataset of {len(dataset)} "
+                f"samples, batch size {cfg.dataloader.batch_size})"
+            )
+
+        steps_per_epoch = len(train_loader)
+        if cfg.training.max_train_steps is not None:
+            steps_per_epoch = min(steps_per_epoch, int(cfg.training.max_train_steps))
+        accumulate = int(cfg.training.gradient_accumulate_every)
+        optimizer_steps_per_epoch = math.ceil(steps_per_epoch / accumulate)
+        self.lr_scheduler = get_scheduler(
+            cfg.training.lr_scheduler,
+            optimizer=self.optimizer,
+            num_warmup_steps=cfg.training.lr_warmup_steps,
+            num_training_steps=optimizer_steps_per_epoch * cfg.training.num_epochs,
+        )
+
+        if not self._resume_if_possible():
+            normalizer = dataset.get_normalizer()
+            self.model.set_normalizer(normalizer)
+            if self.ema_model is not None:
+                self.ema_model.set_normalizer(normalizer)
+
+        self.model.to(device)
+        if self.ema_model is not None:
+            self.ema_model.to(device)
+        _optimizer_to(self.optimizer, device)
+
+        env_runner = hydra.utils.instantiate(cfg.task.env_runner, output_dir=str(self.output_dir))
+        json_logger = JsonLogger(self.output_dir / LOG_FILE)
+        json_logger.truncate_after(self.global_step - 1)
+        wandb_run = self._start_wandb()
+        last_log: dict[str, Any] = {}
+        epochs_this_run = 0
+        max_epochs_per_run = cfg.training.max_epochs_per_run
+        try:
+            with json_logger:
+                while self.epoch < cfg.training.num_epochs:
+                    if max_epochs_per_run is not None and epochs_this_run >= max_epochs_per_run:
+                        break
+                    last_log = self._train_epoch(
+                        train_loader, val_loader, loader_generator, steps_per_epoch,
+                        accumulate, env_runner, device, json_logger, wandb_run,
+                    )
+                    epochs_this_run += 1
+                    stopping = (
+                        self.epoch >= cfg.training.num_epochs
+                        or (max_epochs_per_run is not None
+                            and epochs_this_run >= max_epochs_per_run)
+                    )
+                    if self.epoch % cfg.training.checkpoint_every == 0 or stopping:
+                        self._checkpoint(last_log)
+        finally:
+            wandb_run.finish()
+        return last_log
+
+    def _train_epoch(
+        self, train_loader, val_loader, loader_generator, steps_per_epoch, accumulate,
+        env_runner, device, json_logger, wandb_run,
+    ) -> dict[str, Any]:
+        cfg = self.cfg
+        loader_generator.manual_seed(_epoch_seed(cfg.training.seed, self.epoch))
+        self.model.train()
+        losses = []
+        sampling_batch = None
+        step_log: dict[str, Any] = {}
+        pending = 0  # batches whose gradients wait for the optimizer
+        with tqdm.tqdm(
+            train_loader, total=steps_per_epoch, desc=f"Training epoch {self.epoch}",
+            leave=False, mininterval=cfg.training.tqdm_interval_sec,
+        ) as bar:
+            for batch_idx, batch in enumerate(bar):
+                if batch_idx >= steps_per_epoch:
+                    break
+                if sampling_batch is None:
+                    sampling_batch = dict_apply(batch, lambda t: t.clone())
+                loss = self.model.compute_loss(to_device(batch, device))
+                (loss / accumulate).backward()
+                pending += 1
+                last_batch = batch_idx == steps_per_epoch - 1
+                if pending == accumulate or last_batch:
+                    self._optimizer_step()
+                    pending = 0
+                loss_value = loss.item()
+                losses.append(loss_value)
+                lr = self.lr_scheduler.get_last_lr()[0]
+                bar.set_postfix(loss=f"{loss_value:.4f}", lr=f"{lr:.2e}", refresh=False)
+                step_log = {
+                    "train_loss": loss_value,
+                    "global_step": self.global_step,
+                    "epoch": self.epoch,
+                    "lr": lr,
+                }
+                if not last_batch:
+                    self._log(step_log, json_logger, wandb_run)
+                    self.global_step += 1
+
+        step_log["train_loss"] = float(np.mean(losses))
+        policy = self.ema_model if self.ema_model is not None else self.model
+        policy.eval()
+        epoch_number = self.epoch + 1
+        if epoch_number % cfg.training.rollout_every == 0:
+            step_log.update(env_runner.run(policy))
+        if epoch_number % cfg.training.val_every == 0:
+            val_loss = self._validation_loss(policy, val_loader, device)
+            if val_loss is not None:
+                step_log["val_loss"] = val_loss
+        if epoch_number % cfg.training.sample_every == 0:
+            step_log["train_action_mse_error"] = self._sampled_action_mse(
+                policy, sampling_batch, device
+            )
+        self.model.train()
+        self._log(step_log, json_logger, wandb_run)
+        self.global_step += 1
+        self.epoch += 1
+        return step_log
+
+    def _optimizer_step(self) -> None:
+        max_norm = self.cfg.training.max_grad_norm
+        if max_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), max_norm)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.lr_scheduler.step()
+        if self.ema is not None:
+            self.ema.step(self.model)
+
+    @staticmethod
+    def _log(step_log, json_logger, wandb_run) -> None:
+        json_logger.log(step_log)
+        wandb_run.log(step_log, step=step_log["global_step"])
+
+    def _checkpoint(self, metrics: dict[str, Any]) -> None:
+        new_name, evicted = self.topk.propose(self.epoch, metrics)
+        latest = self.save_checkpoint()
+        self.topk.commit(latest, new_name, evicted)
+
+
+def _optimizer_to(optimizer: torch.optim.Optimizer, device: torch.device) -> None:
+    """Move optimizer state (restored on the CPU) next to its parameters."""
+    for state in optimizer.state.values():
+        for key, value in state.items():
+            if torch.is_tensor(value) and key != "step":
+                state[key] = value.to(device)
+
+
+def load_policy(
+    checkpoint: Checkpoint, cfg: DictConfig, use_ema: bool = True, source: str = "checkpoint"
+) -> torch.nn.Module:
+    """The policy that ``cfg`` describes, with a checkpoint's EMA (or raw) weights.
+
+    ``cfg`` must build the network the checkpoint was trained with, or the error names the
+    parameters that do not fit.
+    """
+    key = "ema_model" if use_ema else "model"
+    if key not in checkpoint.state:
+        raise CheckpointError(
+            f"{source}: no {key!r} weights (trained with training.use_ema=false?); "
+            "evaluate with use_ema=false"
+        )
+    policy = build_policy(cfg)
+    try:
+        policy.load_state_dict(checkpoint.state[key])
+    except RuntimeError as exc:
+        raise CheckpointError(f"{source} does not fit the requested config: {exc}") from None
+    policy.eval()
+    return policy

@@ -1,0 +1,142 @@
+"""ReplayBuffer on real zarr stores: round trips, refusals, attrs, copies, chunking."""
+
+import json
+
+import numpy as np
+import pytest
+
+from diffpour.common.replay_buffer import ReplayBuffer
+
+
+def _frames(rng, length, h, w):
+    """Smooth gradients with a random shift per frame (what a camera sees, not noise)."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    shift = rng.uniform(0, 2 * np.pi, size=(length, 1, 1, 1))
+    chan = np.array([1.0, 2.0, 3.0])
+    img = 127 + 100 * np.sin(xx[None, ..., None] / w * chan * 3 + yy[None, ..., None] / h + shift)
+    return img.astype(np.uint8)
+
+
+def _episode(rng, length, h=24, w=32):
+    return {
+        "camera_0": _frames(rng, length, h, w),
+        "robot_state": rng.normal(size=(length, 16)).astype(np.float32),
+        "timestamp": np.arange(length, dtype=np.float64) / 10.0,
+    }
+
+
+def test_disk_round_trip_and_reopen(tmp_path):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "demo.zarr"
+    rb = ReplayBuffer.create(path)
+    episodes = [_episode(rng, n) for n in (5, 7, 3)]
+    for ep in episodes:
+        rb.add_episode(ep)
+    assert rb.n_episodes == 3 and rb.n_steps == 15
+    np.testing.assert_array_equal(rb.episode_ends, [5, 12, 15])
+    np.testing.assert_array_equal(rb.episode_lengths, [5, 7, 3])
+
+    ro = ReplayBuffer.open(path, mode="r")
+    assert ro.keys() == ["camera_0", "robot_state", "timestamp"]
+    assert "robot_state" in ro and "action" not in ro
+    got = ro.get_episode(1)
+    np.testing.assert_array_equal(got["robot_state"], episodes[1]["robot_state"])
+    np.testing.assert_array_equal(got["timestamp"], episodes[1]["timestamp"])
+    # JPEG is lossy: frames come back close, not equal.
+    err = np.abs(got["camera_0"].astype(int) - episodes[1]["camera_0"]).mean()
+    assert got["camera_0"].shape == (7, 24, 32, 3) and 0 < err < 4
+    sl = ro.get_steps_slice(4, 6, keys=["robot_state"])
+    np.testing.assert_array_equal(sl["robot_state"][0], episodes[0]["robot_state"][4])
+    np.testing.assert_array_equal(sl["robot_state"][1], episodes[1]["robot_state"][0])
+    assert ro["robot_state"][-1].shape == (16,) and ro["camera_0"][:, 0, 0].shape == (15, 3)
+    with pytest.raises(PermissionError):
+        ro.add_episode(_episode(rng, 2))
+
+    rw = ReplayBuffer.open(path, mode="a")
+    rw.add_episode(_episode(rng, 4))
+    assert ReplayBuffer.open(path).n_episodes == 4
+
+
+def test_default_chunks_and_codecs(tmp_path):
+    rb = ReplayBuffer.create(tmp_path / "c.zarr")
+    rb.add_episode(_episode(np.random.default_rng(1), 6))
+    info = rb.chunk_info()
+    assert info["camera_0"]["chunks"] == (1, 24, 32, 3)
+    assert "Jpeg" in info["camera_0"]["compressors"][0]
+    assert info["robot_state"]["chunks"][0] > 1000  # chunked along time
+    assert "zstd" in info["robot_state"]["compressors"][0]
+    meta = json.loads((tmp_path / "c.zarr" / "data" / "camera_0" / ".zarray").read_text())
+    assert meta["zarr_format"] == 2 and meta["compressor"]["id"] == "imagecodecs_jpeg"
+
+
+def test_overrides_per_key(tmp_path):
+    rb = ReplayBuffer.create(tmp_path / "o.zarr")
+    ep = _episode(np.random.default_rng(2), 6)
+    rb.add_episode(ep, chunks={"robot_state": (2, 16)}, compressors={"camera_0": None})
+    assert rb["robot_state"].chunks == (2, 16)
+    assert rb["camera_0"].compressors == ()
+    np.testing.assert_array_equal(rb["camera_0"][:], ep["camera_0"])  # lossless now
+
+
+def test_add_episode_refusals_write_nothing(tmp_path):
+    rng = np.random.default_rng(3)
+    path = tmp_path / "r.zarr"
+    rb = ReplayBuffer.create(path)
+    rb.add_episode(_episode(rng, 4))
+    before = {k: rb[k][:] for k in rb.keys()}
+
+    bad_len = _episode(rng, 4)
+    bad_len["timestamp"] = bad_len["timestamp"][:3]
+    with pytest.raises(ValueError, match=r"differ in length.*'timestamp': 3"):
+        rb.add_episode(bad_len)
+    bad_keys = _episode(rng, 4)
+    bad_keys["action"] = bad_keys.pop("robot_state")
+    with pytest.raises(ValueError, match=r"missing \['robot_state'\], unexpected \['action'\]"):
+        rb.add_episode(bad_keys)
+    bad_dtype = _episode(rng, 4)
+    bad_dtype["robot_state"] = bad_dtype["robot_state"].astype(np.float64)
+    with pytest.raises(ValueError, match="'robot_state': dtype expected float32, found float64"):
+        rb.add_episode(bad_dtype)
+    bad_shape = _episode(rng, 4, h=12)
+    with pytest.raises(ValueError, match=r"'camera_0': trailing shape expected \(24, 32, 3\)"):
+        rb.add_episode(bad_shape)
+
+    again = ReplayBuffer.open(path)
+    assert again.n_episodes == 1
+    for key, value in before.items():
+        assert again[key].array.shape[0] == 4  # no array grew
+        np.testing.assert_array_equal(again[key][:], value)
+
+
+def test_create_refuses_existing_store_and_attrs_persist(tmp_path):
+    path = tmp_path / "a.zarr"
+    rb = ReplayBuffer.create(path)
+    rb.attrs["converted_bags"] = ["bag_0", "bag_1"]
+    with pytest.raises(FileExistsError, match="a.zarr"):
+        ReplayBuffer.create(path)
+    assert ReplayBuffer.open(path).attrs["converted_bags"] == ["bag_0", "bag_1"]
+    with pytest.raises(ValueError, match="not a replay buffer"):
+        ReplayBuffer.open(tmp_path / "a.zarr" / "data")
+
+
+def test_copy_from_path_selected_keys_and_memory_buffer(tmp_path):
+    rng = np.random.default_rng(4)
+    path = tmp_path / "m.zarr"
+    rb = ReplayBuffer.create(path)
+    for n in (3, 5):
+        rb.add_episode(_episode(rng, n))
+    mem = ReplayBuffer.copy_from_path(path, keys=["camera_0", "robot_state"], progress=False)
+    assert mem.backend == "memory" and mem.keys() == ["camera_0", "robot_state"]
+    np.testing.assert_array_equal(mem.episode_ends, [3, 8])
+    np.testing.assert_array_equal(mem["camera_0"][:], rb["camera_0"][:])  # same JPEG bytes
+    # Frames stay compressed in memory: stored bytes well below raw bytes.
+    info = mem.chunk_info()["camera_0"]
+    assert info["nbytes_stored"] < info["nbytes"]
+    with pytest.raises(KeyError, match="action"):
+        ReplayBuffer.copy_from_path(path, keys=["action"])
+
+    scratch = ReplayBuffer.create()  # in-memory, writable
+    scratch.add_episode(_episode(rng, 2))
+    scratch.drop_episode()
+    scratch.add_episode(_episode(rng, 3))
+    assert scratch.n_episodes == 1 and scratch.n_steps == 3

@@ -12,7 +12,7 @@ from diffpour.workspace import config_util
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train_diffusion_unet_hybrid")
 def main(cfg: DictConfig) -> None:
-    config_util.check_obs_variant(cfg)
+    config_util.apply_obs_variant(cfg)
     workspace_cls = hydra.utils.get_class(cfg._target_)
     workspace = workspace_cls(cfg)
     workspace.run()

@@ -4,6 +4,7 @@
 defaults:
   - task: kuka_pouring
   - obs: multi_view_torque
+  - rgb_model: resnet18
   - _self_
 
 name: train_diffusion_unet_hybrid
@@ -12,8 +13,9 @@ _target_: diffpour.workspace.train_diffusion_unet_hybrid_workspace.TrainDiffusio
 task_name: ${task.name}
 exp_name: default
 
-# The task lists every key it provides; the obs variant picks some of them.
-shape_meta: ${select_shape_meta:${task.shape_meta},${obs.keys}}
+# The task lists every key it provides; the obs variant picks some of them. train.py and
+# eval.py fill this in as task.shape_meta restricted to obs.keys (config_util.apply_obs_variant).
+shape_meta: ???
 
 horizon: 8
 n_obs_steps: 3
@@ -36,19 +38,16 @@ policy:
   obs_encoder:
     _target_: diffpour.model.vision.multi_image_obs_encoder.MultiImageObsEncoder
     shape_meta: ${shape_meta}
-    rgb_model:
-      _target_: diffpour.model.vision.resnet.get_resnet
-      name: resnet18
-      weights: null
-      norm: group
-      head: spatial_softmax
-      num_keypoints: 32
+    # rgb_model: from the rgb_model group (resnet18 by default)
     resize_shape: null
     crop_shape: ${crop_shape}
     random_crop: true
     share_rgb_model: false
     imagenet_norm: false
-    freeze_rgb: true
+    # Appendix A lists "Freeze encoder: True". Frozen, a randomly initialised ResNet is a
+    # fixed random projection, so the encoder refuses it: freeze only with pretrained
+    # weights (policy.obs_encoder.rgb_model.weights=PATH); otherwise train it end to end.
+    freeze_rgb: false
   horizon: ${horizon}
   n_action_steps: ${n_action_steps}
   n_obs_steps: ${n_obs_steps}
@@ -125,13 +124,16 @@ checkpoint:
 hydra:
   job:
     config:
+      # Sweep job directories are named after their overrides, e.g. obs-single_view
+      # (no '=' or ',' so that the paths can be passed back as overrides, e.g. to eval.py).
       override_dirname:
-        kv_sep: "="
-        item_sep: ","
+        kv_sep: "-"
+        item_sep: "__"
         exclude_keys:
           - task.dataset_path
           - training.device
           - training.resume
+          - training.max_epochs_per_run
           - logging.mode
           - dataloader.num_workers
           - val_dataloader.num_workers

@@ -11,6 +11,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.real_world.bag_episode import read_episode
 from diffpour.real_world.bag_reader import BagConfigError
 from diffpour.real_world.conversion_spec import ConversionSpec
 from diffpour.real_world.convert_bags import CONVERTED_KEY, PENDING_KEY, convert_bags
@@ -86,13 +87,21 @@ def bags(tmp_path_factory):
     return root, truths
 
 
-def check_episode(episode: dict, truth, *, commanded: bool, header_grippers: bool, jpeg=()):
-    """Every field shows the sample nearest to its tick, found from what was written."""
+def check_episode(episode: dict, truth, *, commanded: bool, header_grippers: bool, lossy=()):
+    """Every field shows the sample nearest to its tick, found from what was written.
+
+    ``lossy``: cameras that went through JPEG (a frame differs from its neighbours by 9
+    levels, so a tolerance of 6 still tells frames apart).
+    """
     ticks = np.round(episode["timestamp"] * 1e9).astype(np.int64)
     n = len(ticks)
     assert n == 30  # 3 s at 10 Hz
     # The clock starts at the latest first sample of all streams, 0.1 s apart.
-    first = max(int(stamps[0]) for stamps in truth.stamps.values())
+    clocks = dict(truth.stamps)
+    if not header_grippers:  # std_msgs/Float64 has no header: its record time is its stamp
+        for side in ("left", "right"):
+            clocks[f"/{side}_gripper/command"] = truth.record_times[f"/{side}_gripper/command"]
+    first = max(int(stamps[0]) for stamps in clocks.values())
     assert abs(int(ticks[0]) - first) < 1_000
     np.testing.assert_allclose(np.diff(episode["timestamp"]), 0.1, atol=1e-6)
 
@@ -115,9 +124,8 @@ def check_episode(episode: dict, truth, *, commanded: bool, header_grippers: boo
     grippers = np.zeros((n, 2))
     for k, side in enumerate(("left", "right")):
         topic = f"/{side}_gripper/command"
-        # std_msgs/Float64 has no header: its bag record time is its timestamp.
-        clock = truth.stamps[topic] if header_grippers else truth.record_times[topic]
-        grippers[:, k] = gripper_commands(truth.seconds(topic))[nearest(clock, ticks), k]
+        rows = nearest(clocks[topic], ticks)
+        grippers[:, k] = gripper_commands(truth.seconds(topic))[rows, k]
     np.testing.assert_allclose(episode["robot_state"][:, 14:], grippers, atol=1e-6)
 
     wrench = np.zeros((n, 12))
@@ -139,10 +147,12 @@ def check_episode(episode: dict, truth, *, commanded: bool, header_grippers: boo
         frames = episode[key].astype(int)
         assert episode[key].shape == (n, 240, 320, 3) and episode[key].dtype == np.uint8
         level = frame_level(nearest(truth.stamps[topic], ticks))[:, None, None]
-        tolerance = 6 if key in jpeg else 0  # away from the pattern's edge
-        assert np.abs(frames[:, 60:180, 20:140, 0] - level).max() <= tolerance, key
-        assert np.abs(frames[:, 60:180, 180:300, 0] - (255 - level)).max() <= tolerance, key
-        assert np.abs(frames[:, 60:180, 20:300, 1] - camera_green(number)).max() <= tolerance
+        tolerance = 6 if key in lossy else 0  # away from the pattern's edge
+        left, right = frames[:, 60:180, 20:100], frames[:, 60:180, 220:300]
+        assert np.abs(left[..., 0] - level).max() <= tolerance, key
+        assert np.abs(right[..., 0] - (255 - level)).max() <= tolerance, key
+        for half in (left, right):
+            assert np.abs(half[..., 1] - camera_green(number)).max() <= tolerance, key
 
 
 def test_both_storage_formats_convert_with_aligned_fields(bags, tmp_path):
@@ -167,11 +177,23 @@ def test_both_storage_formats_convert_with_aligned_fields(bags, tmp_path):
         "ee_wrench": (np.float32, (12,)),
         "timestamp": (np.float64, ()),
     }
-    check_episode(
-        buffer.get_episode(0), truths["mcap"], commanded=False, header_grippers=False,
-        jpeg=("camera_0",),
-    )
-    check_episode(buffer.get_episode(1), truths["sqlite"], commanded=True, header_grippers=False)
+    cameras = ("camera_0", "camera_1", "camera_2")  # the dataset stores frames as JPEG
+    mcap, sqlite = buffer.get_episode(0), buffer.get_episode(1)
+    check_episode(mcap, truths["mcap"], commanded=False, header_grippers=False, lossy=cameras)
+    check_episode(sqlite, truths["sqlite"], commanded=True, header_grippers=False, lossy=cameras)
+    # Before storage the raw (rgb8, bgr8) and png frames come out of the bag exact.
+    for name, lossy in (("mcap", ("camera_0",)), ("sqlite", ())):
+        episode = read_episode(root / "lab" / f"pour_{name}", make_spec())
+        check_episode(
+            episode.data,
+            truths[name],
+            commanded=name == "sqlite",
+            header_grippers=False,
+            lossy=lossy,
+        )
+        stored = mcap if name == "mcap" else sqlite
+        for key in ("robot_state", "joint_torque", "action", "ee_wrench", "timestamp"):
+            np.testing.assert_array_equal(stored[key], episode.data[key])
 
 
 def test_per_arm_topics_joint_state_grippers_and_external_torque(bags, tmp_path):
@@ -181,11 +203,26 @@ def test_per_arm_topics_joint_state_grippers_and_external_torque(bags, tmp_path)
     assert [r["action_source"] for r in summary.converted] == ["commanded"]
     episode = ReplayBuffer.open(out).get_episode(0)
     truth = truths["per_arm"]
-    check_episode(episode, truth, commanded=True, header_grippers=True, jpeg=("camera_1",))
+    cameras = ("camera_0", "camera_1", "camera_2")
+    check_episode(episode, truth, commanded=True, header_grippers=True, lossy=cameras)
     ticks = np.round(episode["timestamp"] * 1e9).astype(np.int64)
     topic = "/lbr/external_torque"
     t = truth.seconds(topic)[nearest(truth.stamps[topic], ticks)]
     np.testing.assert_allclose(episode["external_torque"], -joint_efforts(t), atol=2e-5)
+
+
+def test_commanded_positions_from_a_float64_multi_array(tmp_path):
+    topic = "/lbr/command/joint_position"
+    bag = write_synthetic_bag(tmp_path / "array_cmd", commanded_type="float64_multi_array", seed=4)
+    spec = make_spec(**{"commanded.topics": [topic], "action_source": "commanded"})
+    episode = read_episode(bag.path, spec)
+    assert episode.action_source == "commanded"
+    ticks = np.round(episode.data["timestamp"] * 1e9).astype(np.int64)
+    # Float64MultiArray has no header: the converter aligns it by its bag record time.
+    t = bag.seconds(topic)[nearest(bag.record_times[topic], ticks)]
+    np.testing.assert_allclose(episode.data["action"][:, :14], commanded_positions(t), atol=1e-6)
+    with pytest.raises(BagConfigError, match="carries 14 values; expected 14 on one topic"):
+        read_episode(bag.path, make_spec(**{"commanded.topics": [topic, topic]}))
 
 
 def test_reconverting_adds_nothing_and_new_bags_append(bags, tmp_path):
@@ -225,11 +262,15 @@ def test_gaps_and_corrupt_bags_are_reported_and_skipped(bags, tmp_path):
     inbox = tmp_path / "inbox"
     write_synthetic_bag(inbox / "a_good", storage="mcap", seed=10)
     write_synthetic_bag(
-        inbox / "b_joint_gap", storage="sqlite3", seed=11,
+        inbox / "b_joint_gap",
+        storage="sqlite3",
+        seed=11,
         drop={"/lbr/joint_states": [(1.0, 1.4)]},
     )
     write_synthetic_bag(
-        inbox / "c_camera_gap", storage="mcap", seed=12,
+        inbox / "c_camera_gap",
+        storage="mcap",
+        seed=12,
         drop={"/camera_left/color/image_raw": [(2.0, 2.5)]},
     )
     for name, storage in (("d_truncated_sqlite", "sqlite3"), ("e_truncated_mcap", "mcap")):
@@ -243,7 +284,10 @@ def test_gaps_and_corrupt_bags_are_reported_and_skipped(bags, tmp_path):
     assert [r["name"] for r in summary.converted] == ["a_good"]
     reasons = {Path(name).name: reason for name, reason in summary.skipped}
     assert sorted(reasons) == [
-        "b_joint_gap", "c_camera_gap", "d_truncated_sqlite", "e_truncated_mcap",
+        "b_joint_gap",
+        "c_camera_gap",
+        "d_truncated_sqlite",
+        "e_truncated_mcap",
         "f_missing_storage",
     ]
     assert "/lbr/joint_states" in reasons["b_joint_gap"] and "max_gap_s" in reasons["b_joint_gap"]
@@ -293,11 +337,11 @@ def test_config_errors_name_bag_topic_expected_and_found(bags, tmp_path):
     assert str(bag) in message and "cameras.camera_1" in message
     assert "/wrist_cam/image" in message and "/camera_left/color/image_raw" in message
 
-    with pytest.raises(BagConfigError, match="grippers.left.topic: topic /lbr/joint_states"):
+    with pytest.raises(BagConfigError, match="grippers.left.topic: topic /left/wrench has type"):
         convert_bags(bag, out, make_spec(**{"grippers.left.topic": "/left/wrench"}))
     with pytest.raises(ValueError, match="expected 7 distinct names"):
         make_spec(**{"joint_states.right_joint_names": ["a", "b"]})
-    assert ReplayBuffer.open(out).n_episodes == 0
+    assert not out.exists()  # nothing was written
 
 
 def test_interrupted_bookkeeping_is_settled_on_the_next_run(bags, tmp_path):
@@ -323,6 +367,8 @@ def test_a_dataset_of_other_shapes_is_refused(bags, tmp_path):
     convert_bags(root / "lab" / "pour_sqlite", out, make_spec(), progress=False)
     with pytest.raises(ValueError, match=r"camera_0 has per-step shape \(240, 320, 3\)"):
         convert_bags(root / "lab" / "pour_mcap", out, make_spec(image_size=[120, 160]))
+    with pytest.raises(ValueError, match="converted at rate_hz=10.0, this run uses rate_hz=5.0"):
+        convert_bags(root / "lab" / "pour_mcap", out, make_spec(rate_hz=5.0))
     assert ReplayBuffer.open(out).n_episodes == 1
 
 
@@ -330,9 +376,13 @@ def test_command_line_converts_and_passes_the_dataset_checks(bags, tmp_path):
     root, _ = bags
     out = tmp_path / "cli.zarr"
     command = [
-        sys.executable, "-m", "diffpour.real_world.convert_bags",
-        f"input={root / 'lab'}", f"output={out}",
-        "wrench.left=/left/wrench", "wrench.right=/right/wrench",
+        sys.executable,
+        "-m",
+        "diffpour.real_world.convert_bags",
+        f"input={root / 'lab'}",
+        f"output={out}",
+        "wrench.left=/left/wrench",
+        "wrench.right=/right/wrench",
     ]
     result = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr

@@ -116,3 +116,13 @@ def test_fit_refuses_bad_input():
         LinearNormalizer().fit({"a": np.zeros((3, 2))}, mode="minmax")
     with pytest.raises(ValueError, match="NaN"):
         LinearNormalizer().fit({"a": np.array([[0.0, np.nan]])})
+
+
+def test_clipping_survives_state_dict_round_trip():
+    x = np.linspace(-1.0, 1.0, 21, dtype=np.float32).reshape(-1, 1)
+    norm = LinearNormalizer().fit({"joint_torque": x}, clip_margin=0.1)
+    fresh = LinearNormalizer()
+    fresh.load_state_dict(norm.state_dict())
+    y = fresh.normalize({"joint_torque": torch.tensor([[10.0], [0.0]])})["joint_torque"]
+    torch.testing.assert_close(y, torch.tensor([[1.1], [0.0]]))
+    assert fresh.clip_counts == {"joint_torque": 1}

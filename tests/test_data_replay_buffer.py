@@ -140,3 +140,21 @@ def test_copy_from_path_selected_keys_and_memory_buffer(tmp_path):
     scratch.drop_episode()
     scratch.add_episode(_episode(rng, 3))
     assert scratch.n_episodes == 1 and scratch.n_steps == 3
+
+
+def test_zarr_format_3_store_opens_appends_and_copies(tmp_path):
+    import zarr
+
+    path = tmp_path / "v3.zarr"
+    root = zarr.open_group(str(path), mode="w", zarr_format=3)
+    state = np.arange(12, dtype=np.float32).reshape(6, 2)
+    root.create_array("data/robot_state", shape=state.shape, dtype="float32", chunks=(4, 2))[:] = (
+        state
+    )
+    root.create_array("meta/episode_ends", shape=(2,), dtype="int64")[:] = [2, 6]
+    rb = ReplayBuffer.open(path, mode="a")
+    np.testing.assert_array_equal(rb.get_episode(1)["robot_state"], state[2:])
+    rb.add_episode({"robot_state": np.ones((3, 2), np.float32)})
+    mem = ReplayBuffer.copy_from_path(path, progress=False)
+    np.testing.assert_array_equal(mem.episode_ends, [2, 6, 9])
+    np.testing.assert_array_equal(mem["robot_state"][6:], np.ones((3, 2)))

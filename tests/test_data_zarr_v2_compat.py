@@ -20,8 +20,10 @@ def _write_diffusion_policy_store(path, lengths, seed=0):
     total = int(sum(lengths))
     yy, xx = np.mgrid[0:H, 0:W]
     frames = np.stack(
-        [np.stack([(xx * 4 + t) % 256, (yy * 5 + 2 * t) % 256, (xx + yy + t) % 256], -1)
-         for t in range(total)]
+        [
+            np.stack([(xx * 4 + t) % 256, (yy * 5 + 2 * t) % 256, (xx + yy + t) % 256], -1)
+            for t in range(total)
+        ]
     ).astype(np.uint8)
     low_dim = {
         "robot_eef_pose": rng.normal(size=(total, 6)).astype(np.float32),
@@ -46,8 +48,9 @@ def _write_diffusion_policy_store(path, lengths, seed=0):
     )
     cam[:] = frames
     ends = np.cumsum(lengths).astype(np.int64)
-    meta.create_array("episode_ends", shape=ends.shape, dtype="int64", chunks=ends.shape,
-                      compressors=[blosc])[:] = ends
+    meta.create_array(
+        "episode_ends", shape=ends.shape, dtype="int64", chunks=ends.shape, compressors=[blosc]
+    )[:] = ends
     return frames, low_dim, ends
 
 
@@ -83,3 +86,24 @@ def test_open_diffusion_policy_store_unchanged(tmp_path):
     assert sample["action"].shape == (4, 6)
     after = sorted(p.relative_to(path).as_posix() for p in path.rglob("*"))
     assert after == before  # reading never touched the store
+
+
+def test_open_and_copy_zipped_store(tmp_path):
+    """diffusion_policy caches image datasets as <hash>.zarr.zip (entries = store keys)."""
+    import zipfile
+
+    folder = tmp_path / "dp_real.zarr"
+    frames, low_dim, ends = _write_diffusion_policy_store(folder, [5, 6])
+    zipped = tmp_path / "cache.zarr.zip"
+    with zipfile.ZipFile(zipped, "w", compression=zipfile.ZIP_STORED) as zf:
+        for p in sorted(folder.rglob("*")):
+            if p.is_file():
+                zf.write(p, p.relative_to(folder).as_posix())
+
+    rb = ReplayBuffer.open(zipped)
+    np.testing.assert_array_equal(rb.episode_ends, ends)
+    np.testing.assert_array_equal(rb["action"][:], low_dim["action"])
+    mem = ReplayBuffer.copy_from_path(zipped, keys=["camera_0"], progress=False)
+    assert mem.keys() == ["camera_0"]
+    np.testing.assert_array_equal(mem["camera_0"][:], ReplayBuffer.open(folder)["camera_0"][:])
+    assert np.abs(mem["camera_0"][3].astype(int) - frames[3]).mean() < 6

@@ -32,18 +32,15 @@ def hold_still(poses, load_mass=0.0, load_offset=(0.0, 0.0, 0.155), weld=False, 
         spec.body("link_7").add_body(name="load", pos=flange.tolist(), mass=load_mass,
                                      ipos=[0, 0, 0], inertia=[2e-4] * 3, explicitinertial=True)
     if load_mass > 0 and weld:
-        # a free body welded to the flange, like a grasped object; the weld keeps the relative
-        # pose of the reference configuration (arm upright), where the body is placed
-        reference = spec.compile()
-        upright = mujoco.MjData(reference)
-        mujoco.mj_kinematics(reference, upright)
-        load_pos = upright.site("flange").xpos + np.asarray(load_offset)
-        load = spec.worldbody.add_body(name="load", pos=load_pos.tolist())
+        # a free body welded to the flange, like a grasped object
+        load = spec.worldbody.add_body(name="load", pos=[0.0, 0.0, 1.5])
         load.add_freejoint()
         load.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.03, 0, 0], mass=load_mass,
                       contype=0, conaffinity=0)
+        # weld data: anchor (3), pose of the load in link_7's frame (3 + 4), torque scale
         spec.add_equality(type=mujoco.mjtEq.mjEQ_WELD, name1="link_7", name2="load",
-                          objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.01, 1.0])
+                          objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.01, 1.0],
+                          data=[0, 0, 0, *flange, 1, 0, 0, 0, 1, 0])
     model = spec.compile()
     data = mujoco.MjData(model)
     qs, taus = [], []
@@ -149,6 +146,9 @@ def test_inverse_dynamics_matches_a_moving_simulated_arm():
     assert np.abs(tau - grav)[inner].max() > 5.0  # the motion is far from quasi-static
     # what is left is the joints' friction loss (0.1 Nm in the model)
     assert np.abs(tau - full)[inner].max() < 0.2
+    torque = np.concatenate([tau, np.zeros_like(tau)], axis=1)
+    residual = residual_torque(state, torque, dynamics="inverse", timestamps=t)
+    np.testing.assert_allclose(residual[:, :7], tau - full, atol=1e-9)
 
 
 def test_bad_shapes_are_refused():
@@ -160,5 +160,7 @@ def test_bad_shapes_are_refused():
         default_model().gravity_torque(np.zeros((3, 12)))
     with pytest.raises(ValueError, match="NaN or Inf"):
         residual_torque(np.full((2, 16), np.nan), np.zeros((2, 14)))
+    with pytest.raises(ValueError, match="needs the episode's timestamps"):
+        residual_torque(np.zeros((4, 16)), np.zeros((4, 14)), dynamics="inverse")
     with pytest.raises(ValueError, match="payload mass"):
         Payload(-1.0)

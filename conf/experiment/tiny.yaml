@@ -1,5 +1,8 @@
 # @package _global_
-# Seconds-sized run for tests and smoke checks: tiny images, tiny UNet, few steps.
+# Seconds-sized run for tests and smoke checks: tiny images, tiny CNN, tiny UNet, few steps.
+defaults:
+  - override /rgb_model: tiny_cnn
+
 exp_name: tiny
 
 task:
@@ -13,9 +16,6 @@ task:
 crop_shape: [44, 58]
 
 policy:
-  obs_encoder:
-    rgb_model:
-      num_keypoints: 8
   num_inference_steps: 8
   diffusion_step_embed_dim: 16
   down_dims: [16, 32]

@@ -5,10 +5,12 @@ chunked along time with Blosc/zstd. ``register_codecs`` makes imagecodecs' numco
 (``imagecodecs_jpeg``, ``imagecodecs_jpeg2k``, ...) known to numcodecs so stores written by
 other tools (e.g. diffusion_policy's real-robot datasets) open.
 
-Why JPEG (quality 90) for frames: on a 240x320 natural image it takes ~25 kB/frame and
-decodes in ~0.45 ms, where Jpeg2k (the codec diffusion_policy's real datasets use) needs
-~9 ms and JPEG XL ~7 ms; a data loader decodes 9 frames per sample, so decode time, not
-disk size, bounds throughput. 150 demos x 300 steps x 3 cameras stays ~3.4 GB in memory.
+Why JPEG (quality 90, libjpeg-turbo) for frames: on 240x320 crops of a photograph it
+stores ~27 kB/frame (12 % of the raw 230 kB, PSNR ~36 dB) and decodes in ~0.3 ms, where
+Jpeg2k level 50 (the codec of diffusion_policy's real datasets) takes ~48 kB and ~9 ms and
+JPEG XL ~7 ms. A data loader decodes 9 frames per sample, so decode time bounds its
+throughput. The in-memory copy keeps the JPEG bytes: 150 demos x 300 steps x 3 cameras
+come to ~3.6 GB instead of 31 GB raw (benchmarks/bench_dataloader.py).
 """
 
 from __future__ import annotations

@@ -19,6 +19,7 @@ overwrites the leftovers. Each chunk / metadata file is replaced atomically by t
 from __future__ import annotations
 
 import os
+import zipfile
 from collections.abc import Iterable, Mapping, MutableMapping
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ from typing import Any
 import numpy as np
 import zarr
 from tqdm import tqdm
-from zarr.storage import LocalStore, MemoryStore
+from zarr.storage import LocalStore, MemoryStore, ZipStore
 
 from diffpour.common.codecs import default_chunks, default_compressor, register_codecs
 
@@ -34,12 +35,58 @@ _UNSET = object()
 _EPISODE_ENDS_CHUNK = 4096
 
 
+class _FrameChunkReader:
+    """Decodes one-step chunks straight from an in-memory copy's chunk dict.
+
+    A zarr read goes through its async event loop (~0.6 ms a call, more than a JPEG
+    frame's decode); a data loader reads thousands of frames a second, so frame reads of
+    in-memory copies skip it. Only plain zarr-2 arrays chunked one step per chunk qualify.
+    """
+
+    def __init__(self, array: zarr.Array, chunks: Mapping[str, Any]):
+        md = array.metadata
+        self.chunks = chunks
+        self.codec = md.compressor
+        self.prefix = array.path + "/"
+        self.tail = (0,) * (array.ndim - 1)
+        self.encode_key = md.encode_chunk_key
+        self.frame_shape = tuple(array.shape[1:])
+        self.dtype = array.dtype
+        self.fill = md.fill_value if md.fill_value is not None else 0
+
+    @staticmethod
+    def supports(array: zarr.Array) -> bool:
+        md = array.metadata
+        return (
+            md.zarr_format == 2
+            and array.ndim >= 2
+            and array.chunks[0] == 1
+            and tuple(array.chunks[1:]) == tuple(array.shape[1:])
+            and not md.filters
+            and md.order == "C"
+        )
+
+    def read(self, steps: range) -> np.ndarray:
+        out = np.empty((len(steps), *self.frame_shape), dtype=self.dtype)
+        for j, i in enumerate(steps):
+            raw = self.chunks.get(self.prefix + self.encode_key((i, *self.tail)))
+            if raw is None:  # zarr skips chunks that equal the fill value
+                out[j] = self.fill
+                continue
+            data = raw.as_numpy_array()
+            if self.codec is not None:
+                data = np.asarray(self.codec.decode(data))
+            out[j] = data.view(self.dtype).reshape(self.frame_shape)
+        return out
+
+
 class CommittedArray:
     """Read view of a data array limited to its committed steps (``n_steps`` rows)."""
 
-    def __init__(self, array: zarr.Array, n_steps: int):
+    def __init__(self, array: zarr.Array, n_steps: int, frames: _FrameChunkReader | None = None):
         self.array = array
         self.n_steps = int(n_steps)
+        self._frames = frames
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -87,6 +134,11 @@ class CommittedArray:
         raise TypeError(f"unsupported index {index!r} (use an int or a slice along time)")
 
     def __getitem__(self, index: Any) -> np.ndarray:
+        if self._frames is not None and isinstance(index, (slice, int, np.integer)):
+            t = self._time_index(index)
+            if isinstance(t, int):
+                return self._frames.read(range(t, t + 1))[0]
+            return self._frames.read(range(t.start, t.stop, t.step))
         if isinstance(index, tuple):
             if not index:
                 return self.array[: self.n_steps]
@@ -102,6 +154,37 @@ class CommittedArray:
         return f"CommittedArray(shape={self.shape}, dtype={self.dtype}, chunks={self.chunks})"
 
 
+def _is_zip(path: Path) -> bool:
+    return path.is_file() and zipfile.is_zipfile(path)
+
+
+class _EntryReader:
+    """Raw entries (key -> bytes) of a directory or zip store, for verbatim copies."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.zip = zipfile.ZipFile(path) if _is_zip(path) else None
+
+    def keys(self) -> list[str]:
+        if self.zip is not None:
+            return [n for n in self.zip.namelist() if not n.endswith("/")]
+        out = []
+        for dirpath, _, filenames in os.walk(self.path):
+            rel = Path(dirpath).relative_to(self.path).as_posix()
+            out += [name if rel == "." else f"{rel}/{name}" for name in filenames]
+        return out
+
+    def read(self, key: str) -> bytes:
+        return self.zip.read(key) if self.zip is not None else (self.path / key).read_bytes()
+
+    def __enter__(self) -> _EntryReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.zip is not None:
+            self.zip.close()
+
+
 def _open_group(store, mode: str) -> zarr.Group:
     register_codecs()
     # Consolidated metadata may list keys a partial copy dropped: always read the tree.
@@ -112,14 +195,23 @@ class ReplayBuffer:
     """Episodes of named arrays in one zarr group. Build with ``create``, ``open`` or
     ``copy_from_path``."""
 
-    def __init__(self, root: zarr.Group, path: str | None = None, read_only: bool = False):
+    def __init__(
+        self,
+        root: zarr.Group,
+        path: str | None = None,
+        read_only: bool = False,
+        source: str | None = None,
+        chunk_dict: Mapping[str, Any] | None = None,
+    ):
         self.root = root
+        self._chunk_dict = chunk_dict  # the raw chunks of an in-memory copy
         self.path = path
         self.read_only = read_only
+        # Named in error messages: the directory, or what an in-memory copy was made from.
+        self.where = path or (f"in-memory copy of {source}" if source else "in-memory store")
         if "data" not in root or "meta" not in root or "episode_ends" not in root["meta"]:
-            where = path or "in-memory store"
             raise ValueError(
-                f"{where}: not a replay buffer (expected groups 'data' and 'meta' and the "
+                f"{self.where}: not a replay buffer (expected groups 'data' and 'meta' and the "
                 f"array 'meta/episode_ends'; found {sorted(root.keys())})"
             )
         self._data: zarr.Group = root["data"]
@@ -165,9 +257,15 @@ class ReplayBuffer:
         if mode not in ("r", "a"):
             raise ValueError(f"mode must be 'r' or 'a', found {mode!r}")
         p = Path(path)
-        if not p.is_dir():
+        if _is_zip(p):
+            # diffusion_policy caches its image datasets as <name>.zarr.zip.
+            if mode != "r":
+                raise ValueError(f"{p}: zip stores open read-only; copy it to append")
+            store = ZipStore(str(p), mode="r")
+        elif p.is_dir():
+            store = LocalStore(str(p), read_only=(mode == "r"))
+        else:
             raise FileNotFoundError(f"{p}: no zarr store there")
-        store = LocalStore(str(p), read_only=(mode == "r"))
         root = _open_group(store, mode="r" if mode == "r" else "r+")
         return cls(root, path=str(p), read_only=(mode == "r"))
 
@@ -175,7 +273,7 @@ class ReplayBuffer:
     def copy_from_path(
         cls, path: str | os.PathLike, keys: Iterable[str] | None = None, progress: bool = True
     ) -> ReplayBuffer:
-        """In-memory copy of a directory store (all keys or ``keys``).
+        """In-memory copy of a directory or zip store (all keys or ``keys``).
 
         Chunks are copied as stored, still compressed: camera frames stay JPEG in memory.
         """
@@ -186,26 +284,23 @@ class ReplayBuffer:
         if missing:
             raise KeyError(f"{src}: keys {missing} not in store; available {source.keys()}")
         prefixes = ["meta/"] + [f"data/{k}/" for k in wanted]
-        files = []
-        for dirpath, _, filenames in os.walk(src):
-            rel_dir = Path(dirpath).relative_to(src).as_posix()
-            rel_dir = "" if rel_dir == "." else rel_dir + "/"
-            for name in filenames:
-                key = rel_dir + name
-                if name.endswith(".partial"):
-                    continue  # a write torn by a crash
-                is_metadata = name in (".zgroup", ".zattrs", ".zarray", "zarr.json")
-                top_level = key.count("/") == 0 or (
-                    key.startswith("data/") and key.count("/") == 1
-                )
-                if (is_metadata and top_level) or any(key.startswith(pf) for pf in prefixes):
-                    files.append(key)
+
+        def wanted_entry(key: str) -> bool:
+            name = key.rsplit("/", 1)[-1]
+            if name.endswith(".partial"):
+                return False  # a write torn by a crash
+            is_metadata = name in (".zgroup", ".zattrs", ".zarray", "zarr.json")
+            top_level = key.count("/") == 0 or (key.startswith("data/") and key.count("/") == 1)
+            return (is_metadata and top_level) or any(key.startswith(pf) for pf in prefixes)
+
         proto = zarr.core.buffer.default_buffer_prototype()
         store_dict: MutableMapping[str, Any] = {}
-        for key in tqdm(files, desc=f"copy {src.name} to memory", disable=not progress):
-            store_dict[key] = proto.buffer.from_bytes((src / key).read_bytes())
+        with _EntryReader(src) as reader:
+            keys_to_copy = [k for k in reader.keys() if wanted_entry(k)]
+            for key in tqdm(keys_to_copy, desc=f"copy {src.name} to memory", disable=not progress):
+                store_dict[key] = proto.buffer.from_bytes(reader.read(key))
         root = _open_group(MemoryStore(store_dict=store_dict), mode="r+")
-        return cls(root, path=None)
+        return cls(root, path=None, source=str(src), chunk_dict=store_dict)
 
     # ------------------------------------------------------------------ bookkeeping
     def _refresh(self) -> None:
@@ -220,12 +315,16 @@ class ReplayBuffer:
             n_valid += 1
         self._episode_ends = raw[:n_valid].copy()
         self._arrays = dict(sorted(self._data.arrays()))
+        self._frame_readers = {}
+        if self._chunk_dict is not None:
+            for name, arr in self._arrays.items():
+                if _FrameChunkReader.supports(arr):
+                    self._frame_readers[name] = _FrameChunkReader(arr, self._chunk_dict)
         n_steps = self.n_steps
         short = {k: a.shape[0] for k, a in self._arrays.items() if a.shape[0] < n_steps}
         if short:
             raise ValueError(
-                f"{self.path or 'in-memory store'}: data arrays shorter than "
-                f"episode_ends[-1]={n_steps}: {short}"
+                f"{self.where}: data arrays shorter than episode_ends[-1]={n_steps}: {short}"
             )
 
     @property
@@ -261,10 +360,8 @@ class ReplayBuffer:
 
     def __getitem__(self, key: str) -> CommittedArray:
         if key not in self._arrays:
-            raise KeyError(
-                f"{self.path or 'in-memory store'}: no data key {key!r}; keys: {self.keys()}"
-            )
-        return CommittedArray(self._arrays[key], self.n_steps)
+            raise KeyError(f"{self.where}: no data key {key!r}; keys: {self.keys()}")
+        return CommittedArray(self._arrays[key], self.n_steps, self._frame_readers.get(key))
 
     def episode_slice(self, i: int) -> slice:
         n = self.n_episodes
@@ -293,7 +390,7 @@ class ReplayBuffer:
 
     # ------------------------------------------------------------------ writing
     def _validate_episode(self, data: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], int]:
-        where = self.path or "in-memory store"
+        where = self.where
         if not isinstance(data, Mapping) or not data:
             raise ValueError(f"{where}: add_episode needs a non-empty dict of arrays")
         arrays = {k: np.asarray(v) for k, v in data.items()}

@@ -50,7 +50,8 @@ class SequenceSampler:
 
     ``key_first_k`` maps a key to the number of leading window steps to load for it (image
     keys only need the n_obs_steps observation frames); those keys come back with that
-    many steps instead of ``sequence_length``.
+    many steps instead of ``sequence_length``. ``arrays`` supplies ready (T, ...) arrays
+    for some keys (e.g. a transformed torque) instead of reading the buffer's.
     """
 
     def __init__(
@@ -63,6 +64,7 @@ class SequenceSampler:
         key_first_k: Mapping[str, int] | None = None,
         episode_mask: np.ndarray | None = None,
         cache_low_dim: bool = True,
+        arrays: Mapping[str, np.ndarray] | None = None,
     ):
         if sequence_length < 1:
             raise ValueError(f"sequence_length must be >= 1, found {sequence_length}")
@@ -90,7 +92,16 @@ class SequenceSampler:
         self.indices = self._build_indices(np.asarray(replay_buffer.episode_ends), episode_mask)
 
         self._arrays = {}
+        given = arrays or {}
         for key in self.keys:
+            if key in given:
+                if len(given[key]) != replay_buffer.n_steps:
+                    raise ValueError(
+                        f"arrays[{key!r}] has {len(given[key])} steps, the replay buffer "
+                        f"{replay_buffer.n_steps}"
+                    )
+                self._arrays[key] = given[key]
+                continue
             arr = replay_buffer[key]
             small = arr.nbytes <= _CACHE_MAX_BYTES and not is_image_array(arr.shape, arr.dtype)
             self._arrays[key] = np.asarray(arr[:]) if cache_low_dim and small else arr

@@ -17,7 +17,9 @@ from diffpour.dataset.base_dataset import BaseImageDataset
 from diffpour.dataset.shape_meta import check_finite, parse_shape_meta, validate_against_shape_meta
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
 
-TORQUE_REPRESENTATIONS = ("raw",)
+TORQUE_REPRESENTATIONS = ("raw", "residual")
+RGB_DTYPES = ("float32", "uint8")
+_INV_255 = np.float32(1.0 / 255.0)
 
 
 def _plain(obj: Any) -> Any:
@@ -32,8 +34,11 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
-def frames_to_tensor(frames: np.ndarray, hw: tuple[int, int]) -> torch.Tensor:
-    """(K, H', W', C) uint8 -> (K, C, H, W) float32 in [0, 1], resized when sizes differ."""
+def frames_to_tensor(
+    frames: np.ndarray, hw: tuple[int, int], dtype: str = "float32"
+) -> torch.Tensor:
+    """(K, H', W', C) uint8 -> (K, C, H, W) float32 in [0, 1] (or uint8 0..255 with
+    ``dtype="uint8"``), resized when the stored size differs."""
     h, w = hw
     if frames.shape[1:3] != (h, w):
         shrink = frames.shape[1] > h or frames.shape[2] > w
@@ -41,10 +46,13 @@ def frames_to_tensor(frames: np.ndarray, hw: tuple[int, int]) -> torch.Tensor:
         frames = np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
         if frames.ndim == 3:  # cv2 drops a single channel
             frames = frames[..., None]
-    chw = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
-    out = torch.empty(chw.shape, dtype=torch.float32)
-    out.copy_(chw)
-    return out.mul_(1.0 / 255.0)
+    # numpy, single-threaded: torch's threaded copy only adds contention in loader workers.
+    chw = np.ascontiguousarray(frames.transpose(0, 3, 1, 2))
+    if dtype == "uint8":
+        return torch.from_numpy(chw)
+    out = np.empty(chw.shape, dtype=np.float32)
+    np.multiply(chw, _INV_255, out=out)
+    return torch.from_numpy(out)
 
 
 class PouringImageDataset(BaseImageDataset):
@@ -53,6 +61,11 @@ class PouringImageDataset(BaseImageDataset):
 
     Padding: ``pad_before = n_obs_steps - 1`` and ``pad_after = n_action_steps - 1 +
     n_latency_steps`` repeat an episode's first / last step.
+
+    ``rgb_dtype="uint8"`` returns frames as uint8 (0..255) instead of float32 in [0, 1]:
+    a batch of 64 x 3 cameras x 3 steps at 240x320 is 530 MB as float32 but 133 MB as
+    uint8, and moving it from loader workers costs more than decoding it; the consumer
+    then converts on its device (``x.float() / 255``).
     """
 
     def __init__(
@@ -68,6 +81,7 @@ class PouringImageDataset(BaseImageDataset):
         max_train_episodes: int | None = None,
         in_memory: bool = True,
         torque_representation: str = "raw",
+        rgb_dtype: str = "float32",
     ):
         super().__init__()
         if torque_representation not in TORQUE_REPRESENTATIONS:
@@ -75,6 +89,8 @@ class PouringImageDataset(BaseImageDataset):
                 f"torque_representation must be one of {TORQUE_REPRESENTATIONS}, found "
                 f"{torque_representation!r}"
             )
+        if rgb_dtype not in RGB_DTYPES:
+            raise ValueError(f"rgb_dtype must be one of {RGB_DTYPES}, found {rgb_dtype!r}")
         if n_obs_steps < 1 or n_obs_steps > horizon:
             raise ValueError(f"n_obs_steps must be in [1, horizon={horizon}], found {n_obs_steps}")
         self.dataset_path = str(dataset_path)
@@ -84,6 +100,7 @@ class PouringImageDataset(BaseImageDataset):
         self.n_action_steps = int(n_action_steps)
         self.n_latency_steps = int(n_latency_steps)
         self.torque_representation = torque_representation
+        self.rgb_dtype = rgb_dtype
         self.seed = seed
 
         specs, self.action_shape = parse_shape_meta(self.shape_meta)
@@ -93,7 +110,15 @@ class PouringImageDataset(BaseImageDataset):
 
         on_disk = ReplayBuffer.open(self.dataset_path, mode="r")
         validate_against_shape_meta(on_disk, specs, self.action_shape, self.dataset_path)
+        residual = torque_representation == "residual" and "joint_torque" in self.low_dim_keys
         keys = self.rgb_keys + self.low_dim_keys + ["action"]
+        if residual and "robot_state" not in keys:
+            if "robot_state" not in on_disk:
+                raise ValueError(
+                    f"dataset {self.dataset_path}: torque_representation='residual' needs "
+                    f"'data/robot_state' (joint positions), which the store lacks"
+                )
+            keys.append("robot_state")
         if in_memory:
             self.replay_buffer = ReplayBuffer.copy_from_path(self.dataset_path, keys=keys)
         else:
@@ -101,6 +126,14 @@ class PouringImageDataset(BaseImageDataset):
         self._low_dim = {k: np.asarray(self.replay_buffer[k][:]) for k in self.low_dim_keys}
         self._low_dim["action"] = np.asarray(self.replay_buffer["action"][:])
         check_finite(self.replay_buffer, list(self._low_dim), self.dataset_path, self._low_dim)
+        if residual:
+            # tau_raw - tau_grav(q): what the held load and contacts add to the torque.
+            from diffpour.force.gravity import residual_torque
+
+            state = self._low_dim.get("robot_state")
+            if state is None:
+                state = np.asarray(self.replay_buffer["robot_state"][:])
+            self._low_dim["joint_torque"] = residual_torque(state, self._low_dim["joint_torque"])
 
         n_episodes = self.replay_buffer.n_episodes
         if n_episodes == 0:
@@ -119,6 +152,7 @@ class PouringImageDataset(BaseImageDataset):
             keys=obs_keys + ["action"],
             key_first_k={k: self.n_obs_steps for k in obs_keys},
             episode_mask=mask,
+            arrays=self._low_dim,
         )
 
     # ------------------------------------------------------------------ splits / stats
@@ -153,7 +187,9 @@ class PouringImageDataset(BaseImageDataset):
 
     def __getitem__(self, idx: int) -> dict[str, Any]:
         sample = self.sampler.sample_sequence(idx)
-        obs = {k: frames_to_tensor(sample[k], self.rgb_hw[k]) for k in self.rgb_keys}
+        obs = {
+            k: frames_to_tensor(sample[k], self.rgb_hw[k], self.rgb_dtype) for k in self.rgb_keys
+        }
         for key in self.low_dim_keys:
             obs[key] = torch.from_numpy(sample[key].astype(np.float32, copy=False))
         action = torch.from_numpy(sample["action"].astype(np.float32, copy=False))

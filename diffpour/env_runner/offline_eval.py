@@ -105,7 +105,8 @@ class OfflineActionErrorRunner(BaseRunner):
                 f"eval_runner.action_names: {len(names)} names for {len(per_dim)} action dims"
             )
         metrics = {"offline/action_mse": float(per_dim.mean())}
-        metrics.update({f"offline/action_mse/{n}": float(v) for n, v in zip(names, per_dim, strict=True)})
+        for name, value in zip(names, per_dim, strict=True):
+            metrics[f"offline/action_mse/{name}"] = float(value)
         metrics["offline/n_windows"] = float(len(windows))
         self.output_dir.mkdir(parents=True, exist_ok=True)
         with open(self.output_dir / RESULT_FILE, "w", encoding="utf-8") as f:

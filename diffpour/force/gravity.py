@@ -249,9 +249,17 @@ def default_model() -> DualArmModel:
 
 
 def residual_torque(robot_state: np.ndarray, joint_torque: np.ndarray,
-                    model: DualArmModel | None = None) -> np.ndarray:
-    """tau_raw - tau_grav(q) for every step: robot_state (T, 16) or (T, 14), joint_torque
-    (T, 14) -> (T, 14) in joint_torque's float dtype (float32 stays float32)."""
+                    model: DualArmModel | None = None, dynamics: str = "gravity",
+                    timestamps: np.ndarray | None = None) -> np.ndarray:
+    """tau_raw - tau_model for every step: robot_state (T, 16) or (T, 14), joint_torque
+    (T, 14) -> (T, 14) in joint_torque's float dtype (float32 stays float32).
+
+    ``dynamics="gravity"`` (default) subtracts tau_grav(q) step by step, so any concatenation
+    of episodes can be passed at once. ``"inverse"`` subtracts the full inverse dynamics with
+    velocities and accelerations differenced over ``timestamps``: pass ONE episode.
+    """
+    if dynamics not in ("gravity", "inverse"):
+        raise ValueError(f"dynamics must be 'gravity' or 'inverse', found {dynamics!r}")
     torque = np.asarray(joint_torque)
     if torque.ndim != 2 or torque.shape[1] != 2 * N_ARM_JOINTS:
         raise ValueError(f"joint_torque must be (T, 14), found shape {torque.shape}")
@@ -261,4 +269,10 @@ def residual_torque(robot_state: np.ndarray, joint_torque: np.ndarray,
                          f"joint_torque, found shape {state.shape}")
     model = model or default_model()
     dtype = torque.dtype if np.issubdtype(torque.dtype, np.floating) else np.float64
-    return (torque.astype(np.float64) - model.gravity_torque(state)).astype(dtype)
+    if dynamics == "inverse":
+        if timestamps is None:
+            raise ValueError("dynamics='inverse' needs the episode's timestamps")
+        expected = model.inverse_dynamics(state, timestamps)
+    else:
+        expected = model.gravity_torque(state)
+    return (torque.astype(np.float64) - expected).astype(dtype)

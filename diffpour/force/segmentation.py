@@ -436,3 +436,18 @@ def ground_truth_events(
 def event_time_errors(detected: KeyEvents, truth: KeyEvents) -> np.ndarray:
     """|t_detected - t_true| per event [s]; NaN where either side is missing."""
     return np.abs(np.asarray(detected.times) - np.asarray(truth.times))
+
+
+def resolve_phase_ids(phases: Sequence, phase_names: Sequence[str] | None) -> list[int]:
+    """Phase ids from names (looked up in ``phase_names``, e.g. a dataset's
+    ``attrs["phase_names"]``) or ids given directly."""
+    ids = []
+    for phase in phases:
+        if isinstance(phase, str):
+            if not phase_names or phase not in phase_names:
+                raise ValueError(f"phase {phase!r} is not among the dataset's phase names "
+                                 f"{list(phase_names or [])}")
+            ids.append(list(phase_names).index(phase))
+        else:
+            ids.append(int(phase))
+    return ids

@@ -11,11 +11,16 @@ Gaussian chunk of ``horizon`` actions with the scheduler (DDPM by default, DDIM 
 diffusers scheduler with the same API), unnormalise. The executed chunk is
 ``action_pred[:, start : start + n_action_steps]`` with
 ``start = n_obs_steps - 1 + n_latency_steps`` (the first action after the current
-observation, shifted by the expected latency).
+observation, shifted by the expected latency). After each call ``last_timing`` holds the
+wall-clock seconds spent encoding (``encoder_s``), denoising (``denoise_s``) and in total.
+
+Inference precision: the UNet may be converted to bfloat16 (``policy.model.to(torch.bfloat16)``)
+to halve the weight traffic of each denoising step; the chunk and the scheduler stay float32.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -88,6 +93,7 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         self.noise_scheduler = noise_scheduler
         self.num_train_timesteps = int(noise_scheduler.config.num_train_timesteps)
         self.num_inference_steps = self._check_steps(num_inference_steps)
+        self.last_timing: dict[str, float] = {}
 
     # ------------------------------------------------------------------ setup
     def _check_steps(self, steps: int | None) -> int:
@@ -183,9 +189,11 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         trajectory = trajectory.to(global_cond.device)
         scheduler = self.noise_scheduler
         scheduler.set_timesteps(steps)
-        cache = self.model.prepare_condition(global_cond, batch)
+        # The chunk and the scheduler stay float32; the UNet may hold bf16 weights.
+        model_dtype = next(self.model.parameters()).dtype
+        cache = self.model.prepare_condition(global_cond.to(model_dtype), batch)
         for t in scheduler.timesteps:
-            model_output = self.model(trajectory, t, cond_cache=cache).float()
+            model_output = self.model(trajectory.to(model_dtype), t, cond_cache=cache).float()
             trajectory = scheduler.step(
                 model_output, t, trajectory, generator=generator
             ).prev_sample
@@ -201,14 +209,28 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
     ) -> dict[str, torch.Tensor]:
         """obs {key: (B, >=To, ...)} -> {"action": (B, Ta, Da), "action_pred": (B, T, Da)}."""
         self._require_normalizer()
+        t_start = self._clock()
         obs = self._select_obs(obs_dict, last=True, where="obs_dict")
         nobs = self.normalizer.normalize(obs)
         global_cond = self.encode_obs(nobs)
+        t_encoded = self._clock()
         naction = self.conditional_sample(global_cond, generator, num_inference_steps)
+        t_denoised = self._clock()
         action_pred = self.normalizer["action"].unnormalize(naction)
         start = self.n_obs_steps - 1 + self.n_latency_steps
         action = action_pred[:, start : start + self.n_action_steps]
+        self.last_timing = {
+            "encoder_s": t_encoded - t_start,
+            "denoise_s": t_denoised - t_encoded,
+            "total_s": self._clock() - t_start,
+        }
         return {"action": action, "action_pred": action_pred}
+
+    def _clock(self) -> float:
+        # Wall clock for ``last_timing``; CUDA work is asynchronous, so wait for it first.
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
 
     def compute_loss(self, batch: Mapping) -> torch.Tensor:
         """Diffusion loss of ``batch = {"obs": {key: (B, >=To, ...)}, "action": (B, T, Da)}``.

@@ -37,22 +37,17 @@ class Episode:
         return len(self.data["timestamp"])
 
 
-def expected_topic_types(spec: ConversionSpec) -> dict[str, tuple[str, tuple[str, ...]]]:
-    """Required topic → (the config field naming it, accepted message types)."""
-    expected: dict[str, tuple[str, tuple[str, ...]]] = {}
-    for topic in spec.joint_state_topics:
-        expected[topic] = ("joint_states.topics", (JOINT_STATE,))
-    for key, topic in spec.cameras.items():
-        expected[topic] = (f"cameras.{key}", IMAGE_MSGTYPES)
-    expected[spec.left_gripper.topic] = ("grippers.left.topic", GRIPPER_TYPES)
-    expected[spec.right_gripper.topic] = ("grippers.right.topic", GRIPPER_TYPES)
+def expected_topics(spec: ConversionSpec) -> list[tuple[str, str, tuple[str, ...]]]:
+    """(topic, the config field naming it, accepted message types) of every required topic."""
+    expected = [(t, "joint_states.topics", (JOINT_STATE,)) for t in spec.joint_state_topics]
+    expected += [(t, f"cameras.{key}", IMAGE_MSGTYPES) for key, t in spec.cameras.items()]
+    expected.append((spec.left_gripper.topic, "grippers.left.topic", GRIPPER_TYPES))
+    expected.append((spec.right_gripper.topic, "grippers.right.topic", GRIPPER_TYPES))
     for side, topic in zip(("left", "right"), spec.wrench_topics, strict=False):
-        expected[topic] = (f"wrench.{side}", (WRENCH_STAMPED,))
-    for topic in spec.external_torque_topics:
-        expected[topic] = ("external_torque.topics", (JOINT_STATE,))
+        expected.append((topic, f"wrench.{side}", (WRENCH_STAMPED,)))
+    expected += [(t, "external_torque.topics", (JOINT_STATE,)) for t in spec.external_torque_topics]
     if spec.action_source == "commanded":
-        for topic in spec.commanded_topics:
-            expected[topic] = ("commanded.topics", COMMANDED_TYPES)
+        expected += [(t, "commanded.topics", COMMANDED_TYPES) for t in spec.commanded_topics]
     return expected
 
 
@@ -62,7 +57,7 @@ def check_topics(bag: Path, topics: dict[str, str | None], spec: ConversionSpec)
     Returns whether the bag's action comes from commanded joint positions.
     """
     problems = []
-    for topic, (key, accepted) in expected_topic_types(spec).items():
+    for topic, key, accepted in expected_topics(spec):
         if topic not in topics:
             problems.append(f"{key}: topic {topic} not in the bag")
         elif topics[topic] not in accepted:
@@ -100,10 +95,9 @@ def read_episode(bag: Path, spec: ConversionSpec) -> Episode:
             *(spec.commanded_topics if use_commanded else ()),
         ]
         samples = bag_file.read_topics([*lowdim_topics, *spec.cameras.values()])
-        clocked = [t for t in lowdim_topics + list(spec.cameras.values())]
-        if spec.gripper_hold:
-            held = {spec.left_gripper.topic, spec.right_gripper.topic}
-            clocked = [t for t in clocked if t not in held]
+        clocked = set(samples)
+        if spec.gripper_hold:  # held commands may start late; they do not bound the clock
+            clocked -= {spec.left_gripper.topic, spec.right_gripper.topic}
         ticks = target_clock({t: samples[t].stamps for t in clocked}, spec.rate_hz)
         if len(ticks) < 2:
             raise BagContentError(
@@ -132,7 +126,7 @@ def _lowdim_fields(
     torques = _gather_joints(bag, "joint_states", joint_samples, spec, "effort", ticks)
     grippers = np.stack(
         [
-            _gripper_values(spec, gripper, samples[gripper.topic], ticks)
+            _gripper_values(bag, spec, gripper, samples[gripper.topic], ticks)
             for gripper in (spec.left_gripper, spec.right_gripper)
         ],
         axis=1,
@@ -212,7 +206,11 @@ def _gather_joints(
 
 
 def _gripper_values(
-    spec: ConversionSpec, gripper: GripperSpec, samples: TopicSamples, ticks: np.ndarray
+    bag: Path,
+    spec: ConversionSpec,
+    gripper: GripperSpec,
+    samples: TopicSamples,
+    ticks: np.ndarray,
 ) -> np.ndarray:
     """Gripper command per tick, mapped to 0 (open) .. 1 (closed)."""
     if samples.msgtype == JOINT_STATE:
@@ -220,7 +218,7 @@ def _gripper_values(
         if gripper.joint_name is not None:
             if gripper.joint_name not in samples.names:
                 raise BagConfigError(
-                    f"{samples.topic}: gripper joint {gripper.joint_name!r} not found; "
+                    f"bag {bag}: {samples.topic}: gripper joint {gripper.joint_name!r} not found; "
                     f"found {list(samples.names)}"
                 )
             column = samples.names.index(gripper.joint_name)

@@ -59,9 +59,12 @@ def convert_bags(
     """Append every new bag under ``inputs`` as an episode of the dataset at ``output``."""
     bags = find_bags(inputs)
     output = Path(output)
-    buffer = _open_or_create(output)
-    _settle_pending(buffer)
-    done_ids = {record["id"] for record in buffer.attrs.get(CONVERTED_KEY, [])}
+    buffer = _open_existing(output)  # a new dataset is created with its first episode
+    done_ids = set()
+    if buffer is not None:
+        _check_same_rate(buffer, output, spec)
+        _settle_pending(buffer)
+        done_ids = {record["id"] for record in buffer.attrs.get(CONVERTED_KEY, [])}
     summary = ConversionSummary(output=output)
     bar = tqdm(bags, desc="convert bags", unit="bag", disable=not progress)
     for bag in bar:
@@ -82,6 +85,8 @@ def convert_bags(
             summary.skipped.append((str(bag), f"{type(err).__name__}: {err}"))
             log.warning("skipping bag %s: %s", bag, err)
             continue
+        if buffer is None:
+            buffer = ReplayBuffer.create(output)
         _check_compatible(buffer, output, bag, episode)
         record = _append(buffer, bag, bag_id, episode, spec)
         done_ids.add(bag_id)
@@ -89,13 +94,21 @@ def convert_bags(
     return summary
 
 
-def _open_or_create(output: Path) -> ReplayBuffer:
+def _open_existing(output: Path) -> ReplayBuffer | None:
     holds_store = output.is_dir() and any(
         (output / marker).exists() for marker in ("zarr.json", ".zgroup")
     )
-    if holds_store:
-        return ReplayBuffer.open(output, mode="a")
-    return ReplayBuffer.create(output)
+    return ReplayBuffer.open(output, mode="a") if holds_store else None
+
+
+def _check_same_rate(buffer: ReplayBuffer, output: Path, spec: ConversionSpec) -> None:
+    """Episodes of one dataset share one clock: refuse to append at another rate."""
+    earlier = buffer.attrs.get(CONFIG_KEY) or {}
+    if buffer.n_episodes and "rate_hz" in earlier and earlier["rate_hz"] != spec.rate_hz:
+        raise ValueError(
+            f"dataset {output}: its episodes were converted at rate_hz={earlier['rate_hz']}, "
+            f"this run uses rate_hz={spec.rate_hz}; use the same rate or another dataset"
+        )
 
 
 def _settle_pending(buffer: ReplayBuffer) -> None:

@@ -7,8 +7,9 @@ number. Rates jitter like real drivers; header stamps and bag record times diffe
 small transport delay.
 """
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -99,17 +100,15 @@ def _drop(stamps: np.ndarray, start_ns: int, windows: Iterable[tuple[float, floa
     return stamps[keep]
 
 
-def _make_frame(
-    shape: tuple[int, int], level: int, camera_number: int, texture: np.ndarray | None
-) -> np.ndarray:
+def marker_frame(shape: tuple[int, int], camera_number: int, frame_index: int) -> np.ndarray:
+    """Frame whose colours encode the camera and the frame number (see ``frame_level``)."""
     height, width = shape
+    level = frame_level(frame_index)
     frame = np.empty((height, width, 3), np.uint8)
     frame[:, : width // 2, 0] = level
     frame[:, width // 2 :, 0] = 255 - level
     frame[..., 1] = camera_green(camera_number)
     frame[..., 2] = 128
-    if texture is not None:  # benchmark frames: a realistic amount of detail for the codecs
-        frame[..., 2] = texture
     return frame
 
 
@@ -127,12 +126,13 @@ def write_synthetic_bag(
     gripper_rate_hz: float = 50.0,
     wrench_rate_hz: float = 100.0,
     commanded_rate_hz: float | None = 100.0,
+    commanded_type: str = "joint_state",
     per_arm_joint_states: bool = False,
     gripper_type: str = "float64",
     with_wrench: bool = True,
     external_torque: bool = False,
     drop: Mapping[str, Sequence[tuple[float, float]]] | None = None,
-    textured: bool = False,
+    frame_source: Callable[[int, int], np.ndarray] | None = None,
     seed: int = 0,
 ) -> SyntheticBagTruth:
     """Write one recording to ``path`` and return the stamps of everything written.
@@ -140,9 +140,11 @@ def write_synthetic_bag(
     Topics: ``/lbr/joint_states`` (or ``/left/joint_states`` and ``/right/joint_states``),
     three cameras, ``/left_gripper/command`` and ``/right_gripper/command`` (std_msgs/Float64
     without header, or sensor_msgs/JointState), ``/left/wrench`` and ``/right/wrench``
-    (WrenchStamped), optionally ``/lbr/command/joint_states`` (commanded JointState) and
+    (WrenchStamped), optionally ``/lbr/command/joint_states`` (commanded JointState, or
+    ``/lbr/command/joint_position`` with std_msgs/Float64MultiArray) and
     ``/lbr/external_torque`` (JointState effort). ``drop`` removes messages of a topic in
-    time windows (seconds from the start) to create gaps.
+    time windows (seconds from the start) to create gaps. ``frame_source(camera_number,
+    frame_index)`` returns RGB frames of ``image_shape`` instead of the marker frames.
     """
     if storage not in _STORAGES:
         raise ValueError(f"storage: expected one of {sorted(_STORAGES)}, found {storage!r}")
@@ -217,12 +219,26 @@ def write_synthetic_bag(
                 s, names, joint_positions(seconds(s)), joint_efforts(seconds(s))
             ),
         )
-    if commanded_rate_hz:
+    if commanded_rate_hz and commanded_type == "joint_state":
         schedule(
             "/lbr/command/joint_states",
             commanded_rate_hz,
             0.002,
             lambda s, i: joint_state(s, names, commanded_positions(seconds(s))),
+        )
+    elif commanded_rate_hz and commanded_type == "float64_multi_array":
+        schedule(
+            "/lbr/command/joint_position",
+            commanded_rate_hz,
+            0.002,
+            lambda s, i: types["std_msgs/msg/Float64MultiArray"](
+                layout=types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0),
+                data=commanded_positions(seconds(s)),
+            ),
+        )
+    elif commanded_rate_hz:
+        raise ValueError(
+            f"commanded_type: expected joint_state or float64_multi_array, found {commanded_type!r}"
         )
     if external_torque:
         schedule(
@@ -252,11 +268,10 @@ def write_synthetic_bag(
                 0.002,
                 lambda s, i, k=side_index: _wrench_msg(types, header(s), wrenches(seconds(s)), k),
             )
-    texture = rng.integers(0, 256, image_shape, dtype=np.uint8) if textured else None
     for number, (topic, fmt) in enumerate(zip(camera_topics.values(), image_formats, strict=True)):
 
         def make_image(s, i, n=number, f=fmt):
-            frame = _make_frame(image_shape, frame_level(i), n, texture)
+            frame = (frame_source or partial(marker_frame, image_shape))(n, i)
             return _image_msg(types, header(s, f"camera_{n}"), frame, f)
 
         schedule(topic, camera_rate_hz, 0.004, make_image)

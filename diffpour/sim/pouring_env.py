@@ -167,20 +167,25 @@ class PouringEnv:
         self.data.qpos[adr + 3 : adr + 7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
 
     def _grain_lattice(self, centre: np.ndarray, n: int) -> np.ndarray:
+        """Close-packed layers of grains inside the source, so they settle with little drop."""
         r = self.config.scene.grain_radius
-        spacing = 2.0 * r + 0.0015
-        reach = self.config.scene.source.inner_radius - r - 0.001
-        ticks = np.arange(-reach, reach + 1e-9, spacing)
-        gx, gy = np.meshgrid(ticks, ticks)
-        ring = np.hypot(gx, gy) <= reach
-        layer = np.column_stack([gx[ring], gy[ring]])
-        n_layers = math.ceil(n / len(layer))
-        pts = [
-            np.column_stack([layer, np.full(len(layer), r + 0.006 + k * spacing)])
-            for k in range(n_layers)
-        ]
-        pts = np.concatenate(pts)[:n]
-        pts[:, :2] += self.rng.uniform(-0.0007, 0.0007, size=(n, 2))
+        spacing = 2.0 * r + 0.0005
+        reach = self.config.scene.source.inner_radius - r - 0.0008
+        pts = []
+        k = 0
+        while len(pts) < n:
+            shift = (spacing / 2.0, spacing / (2.0 * math.sqrt(3.0))) if k % 2 else (0.0, 0.0)
+            z = r + self.config.scene.source.wall + 0.001 + k * spacing * math.sqrt(2.0 / 3.0)
+            rows = np.arange(-reach, reach + 1e-9, spacing * math.sqrt(3.0) / 2.0)
+            for i, y in enumerate(rows):
+                x0 = -reach + (spacing / 2.0 if i % 2 else 0.0)
+                for x in np.arange(x0, reach + 1e-9, spacing):
+                    px, py = x + shift[0], y + shift[1]
+                    if math.hypot(px, py) <= reach:
+                        pts.append((px, py, z))
+            k += 1
+        pts = np.array(pts[:n])
+        pts[:, :2] += self.rng.uniform(-0.0003, 0.0003, size=(n, 2))
         return pts + centre
 
     def _randomize(self) -> None:
@@ -189,8 +194,7 @@ class PouringEnv:
         src_xy = [rng.uniform(*sx), rng.uniform(*sy)]
         tgt_xy = [rng.uniform(*tx), rng.uniform(*ty)]
         wall_step = 2 * math.pi / cfg.scene.source.n_walls
-        self._place_container("source", src_xy, rng.uniform(0, wall_step))
-        self._place_container("target", tgt_xy, rng.uniform(0, wall_step))
+        src_yaw, tgt_yaw = rng.uniform(0, wall_step, size=2)
 
         self.n_active = int(rng.integers(cfg.n_grains[0], cfg.n_grains[1] + 1))
         self.fill_mass = float(rng.uniform(*cfg.fill_mass))
@@ -204,7 +208,14 @@ class PouringEnv:
         m.geom_contype[self.grain_geom] = active.astype(np.int32)
         m.geom_conaffinity[self.grain_geom] = active.astype(np.int32)
         m.geom_friction[self.grain_geom, 0] = friction
+        # The solver's regularisation uses the inverse weights computed from the masses; they
+        # must follow the new grain masses or the grains blow up. mj_setConst uses the data as
+        # scratch space, so the state is placed afterwards.
+        mujoco.mj_setConst(m, self.data)
+        mujoco.mj_resetData(m, self.data)
 
+        self._place_container("source", src_xy, src_yaw)
+        self._place_container("target", tgt_xy, tgt_yaw)
         centre = np.array([src_xy[0], src_xy[1], 0.0])
         pts = self._grain_lattice(centre, self.n_active)
         for i, adr in enumerate(self.grain_qpos):
@@ -224,7 +235,8 @@ class PouringEnv:
         for geoms in self.container_geoms.values():
             tint = rng.uniform(-1, 1, 3) * cfg.colour_jitter
             m.geom_rgba[geoms, :3] = np.clip(d["geom_rgba"][geoms, :3] + tint, 0, 1)
-        m.geom_rgba[self.grain_geom[~active], 3] = 0.0
+        # Parked grains go to geom group 3, which the renderer hides by default.
+        m.geom_group[self.grain_geom] = np.where(active, 0, 3)
 
     def reset(self, seed: int | None = None) -> dict:
         self.rng = np.random.default_rng(seed)

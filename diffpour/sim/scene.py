@@ -30,7 +30,7 @@ class ContainerGeometry:
 
     outer_radius: float
     height: float
-    wall: float = 0.004
+    wall: float = 0.005
     n_walls: int = 16
     mass: float = 0.12
 
@@ -41,8 +41,8 @@ class ContainerGeometry:
 
 @dataclass(frozen=True)
 class SceneConfig:
-    source: ContainerGeometry = ContainerGeometry(outer_radius=0.0325, height=0.095)
-    target: ContainerGeometry = ContainerGeometry(outer_radius=0.040, height=0.085)
+    source: ContainerGeometry = ContainerGeometry(outer_radius=0.030, height=0.095)
+    target: ContainerGeometry = ContainerGeometry(outer_radius=0.0425, height=0.085)
     n_grains_max: int = 120
     grain_radius: float = 0.005
     grain_mass: float = 0.002
@@ -57,7 +57,9 @@ def _add_container(spec: mujoco.MjSpec, name: str, geom: ContainerGeometry, rgba
     mid_r = geom.outer_radius - geom.wall / 2.0
     # Panels overlap a little at the corners so grains cannot slip through the seams.
     half_width = mid_r * math.tan(math.pi / geom.n_walls) + geom.wall / 2.0
-    common = dict(contype=1, conaffinity=1, rgba=rgba, friction=[0.9, 0.01, 0.001], condim=3)
+    # Stiff walls with a small margin: fast grains must not tunnel through 5 mm of wall.
+    common = dict(contype=1, conaffinity=1, rgba=rgba, friction=[0.9, 0.01, 0.001], condim=3,
+                  margin=0.001, solref=[0.008, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2.0])
     body.add_geom(
         name=f"{name}_bottom",
         type=mujoco.mjtGeom.mjGEOM_CYLINDER,

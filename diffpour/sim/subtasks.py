@@ -60,6 +60,7 @@ class SubtaskThresholds:
     collision_force: float = 10.0
     closed_on_nothing_travel: float = 0.0235
     closed_on_nothing_time: float = 1.0
+    grasp_lost_time: float = 0.5
 
 
 @dataclass
@@ -78,6 +79,7 @@ class SubtaskTracker:
         self._held = {"right": False, "left": False}
         self._pour_since: float | None = None
         self._closed_since = [None, None]
+        self._lost_since = {"right": None, "left": None}
         self._motion_ref_q: np.ndarray | None = None
         self._motion_ref_time = 0.0
         self._motion_ref_target = 0
@@ -119,10 +121,16 @@ class SubtaskTracker:
             closed = s.gripper_cmd[i] > 0.5
             if holds[arm]:
                 self._held[arm] = True
+                self._lost_since[arm] = None
             elif self._held[arm] and closed:
-                failed = True  # dropped while the gripper is still closed
+                # Dropped while the gripper is still closed (a brief contact flicker is not).
+                if self._lost_since[arm] is None:
+                    self._lost_since[arm] = s.time
+                if s.time - self._lost_since[arm] >= th.grasp_lost_time:
+                    failed = True
             if not closed:
                 self._held[arm] = False
+                self._lost_since[arm] = None
             if closed and s.finger_travel[i] > th.closed_on_nothing_travel:
                 if self._closed_since[i] is None:
                     self._closed_since[i] = s.time

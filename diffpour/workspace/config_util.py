@@ -6,8 +6,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import hydra
 import torch
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from hydra.errors import InstantiationException
+from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 
 def _to_plain(value: Any) -> Any:
@@ -19,8 +21,9 @@ def _to_plain(value: Any) -> Any:
 def select_shape_meta(task_shape_meta: Mapping, obs_keys: Sequence[str]) -> dict:
     """The task's shape_meta restricted to the observation keys of an obs variant.
 
-    This is the only place where a variant meets a task: the dataset, the policy and
-    the env runner all receive the result (``${shape_meta}`` in the configs).
+    This is the only place where a variant meets a task: :func:`apply_obs_variant` stores
+    the result as the config's top-level ``shape_meta``, which the dataset, the policy and
+    the env runner receive (``${shape_meta}`` in the configs).
     """
     task_shape_meta = _to_plain(task_shape_meta)
     obs_keys = list(_to_plain(obs_keys))
@@ -51,19 +54,36 @@ def checkpoint_run_dir(checkpoint: str) -> str:
 
 def register_resolvers() -> None:
     """Make the resolvers of the configs available to OmegaConf (idempotent)."""
-    OmegaConf.register_new_resolver("select_shape_meta", select_shape_meta, replace=True)
     OmegaConf.register_new_resolver("checkpoint_run_dir", checkpoint_run_dir, replace=True)
 
 
-def check_obs_variant(cfg: DictConfig) -> None:
-    """Fail early, naming task and variant, when the variant asks for a missing key."""
+def apply_obs_variant(cfg: DictConfig) -> DictConfig:
+    """Set ``cfg.shape_meta`` to the task's shape_meta restricted to ``cfg.obs.keys``.
+
+    Fails, naming task and variant, when the variant asks for a key the task lacks.
+    Idempotent; call it again after changing ``task`` or ``obs``.
+    """
     try:
-        select_shape_meta(cfg.task.shape_meta, cfg.obs.keys)
+        shape_meta = select_shape_meta(cfg.task.shape_meta, cfg.obs["keys"])
     except ValueError as exc:
         raise ValueError(
             f"obs variant '{cfg.obs.get('name', '?')}' does not fit task "
             f"'{cfg.task.get('name', '?')}': {exc}"
         ) from None
+    with open_dict(cfg):
+        cfg.shape_meta = shape_meta
+    return cfg
+
+
+def instantiate(node: DictConfig, **kwargs: Any) -> Any:
+    """``hydra.utils.instantiate`` that raises the component's own error (e.g. the dataset's
+    message about a store that does not fit shape_meta) instead of Hydra's wrapper."""
+    try:
+        return hydra.utils.instantiate(node, **kwargs)
+    except InstantiationException as exc:
+        if exc.__cause__ is None:
+            raise
+        raise exc.__cause__ from None
 
 
 def resolve_device(name: str) -> torch.device:

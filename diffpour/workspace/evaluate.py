@@ -12,14 +12,13 @@ import os
 from pathlib import Path
 from typing import Any
 
-import hydra
 import torch
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf
 
 from diffpour.common.checkpoint import load_checkpoint
 from diffpour.workspace.base_workspace import config_from_checkpoint
-from diffpour.workspace.config_util import check_obs_variant, resolve_device
+from diffpour.workspace.config_util import apply_obs_variant, instantiate, resolve_device
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import load_policy
 
 EVAL_LOG = "eval_log.json"
@@ -74,7 +73,7 @@ def _shape_summary(shape_meta: DictConfig | dict) -> dict[str, Any]:
 
 def check_fits(trained_cfg: DictConfig, cfg: DictConfig, applied: list[str], source: str) -> None:
     """Refuse overrides that give the policy other observations or actions than it learnt."""
-    check_obs_variant(cfg)
+    apply_obs_variant(cfg)
     trained = _shape_summary(trained_cfg.shape_meta)
     requested = _shape_summary(cfg.shape_meta)
     if trained != requested:
@@ -102,9 +101,11 @@ def evaluate(eval_cfg: DictConfig, overrides: list[str]) -> dict[str, Any]:
     (output_dir / EVAL_CONFIG).write_text(OmegaConf.to_yaml(cfg, resolve=True), encoding="utf-8")
 
     device = resolve_device(eval_cfg.device)
-    policy = load_policy(checkpoint, cfg, use_ema=eval_cfg.use_ema, source=source).to(device)
+    policy = load_policy(checkpoint, cfg, use_ema=eval_cfg.use_ema, source=source)
+    if policy.device != device:
+        policy.to(device)
     runner_cfg = cfg.task.get("eval_runner") or cfg.task.env_runner
-    runner = hydra.utils.instantiate(runner_cfg, output_dir=str(output_dir))
+    runner = instantiate(runner_cfg, output_dir=str(output_dir))
     torch.manual_seed(int(cfg.training.seed))
     metrics = runner.run(policy)
 

@@ -6,9 +6,9 @@ import copy
 import math
 import os
 import random
+import secrets
 from typing import Any
 
-import hydra
 import numpy as np
 import torch
 import tqdm
@@ -31,7 +31,7 @@ from diffpour.workspace.base_workspace import (
     restore_rng_state,
     seed_everything,
 )
-from diffpour.workspace.config_util import check_obs_variant, resolve_device
+from diffpour.workspace.config_util import apply_obs_variant, instantiate, resolve_device
 
 LOG_FILE = "logs.json.txt"
 WANDB_ID_FILE = "wandb_run_id.txt"
@@ -50,8 +50,8 @@ def _seed_worker(worker_id: int) -> None:
 
 
 def build_policy(cfg: DictConfig) -> torch.nn.Module:
-    check_obs_variant(cfg)
-    return hydra.utils.instantiate(cfg.policy)
+    apply_obs_variant(cfg)
+    return instantiate(cfg.policy)
 
 
 class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
@@ -63,12 +63,12 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         self.model = build_policy(cfg)
         self.ema_model = copy.deepcopy(self.model) if cfg.training.use_ema else None
         self.ema = (
-            hydra.utils.instantiate(cfg.ema, model=self.ema_model)
+            instantiate(cfg.ema, model=self.ema_model)
             if self.ema_model is not None
             else None
         )
         trainable = [p for p in self.model.parameters() if p.requires_grad]
-        self.optimizer = hydra.utils.instantiate(cfg.optimizer, params=trainable)
+        self.optimizer = instantiate(cfg.optimizer, params=trainable)
         self.lr_scheduler = None  # built in run(): its length depends on the dataset
         topk = cfg.checkpoint.topk
         # Its directory is set in run(), once the run directory is known.
@@ -130,7 +130,7 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         if id_file.is_file():
             run_id = id_file.read_text().strip()
         else:
-            run_id = wandb.util.generate_id()
+            run_id = secrets.token_hex(4)
             id_file.write_text(run_id)
         return wandb.init(
             dir=str(self.output_dir),
@@ -183,7 +183,7 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         remove_stale_tmp_files(self.checkpoint_dir)
 
         # The dataset checks the store against shape_meta before anything trains.
-        dataset = hydra.utils.instantiate(cfg.task.dataset)
+        dataset = instantiate(cfg.task.dataset)
         val_dataset = dataset.get_validation_dataset()
         loader_generator = torch.Generator()
         train_loader = self._dataloader(dataset, cfg.dataloader, loader_generator)
@@ -212,12 +212,12 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
             if self.ema_model is not None:
                 self.ema_model.set_normalizer(normalizer)
 
-        self.model.to(device)
+        _module_to(self.model, device)
         if self.ema_model is not None:
-            self.ema_model.to(device)
+            _module_to(self.ema_model, device)
         _optimizer_to(self.optimizer, device)
 
-        env_runner = hydra.utils.instantiate(cfg.task.env_runner, output_dir=str(self.output_dir))
+        env_runner = instantiate(cfg.task.env_runner, output_dir=str(self.output_dir))
         json_logger = JsonLogger(self.output_dir / LOG_FILE)
         json_logger.truncate_after(self.global_step - 1)
         wandb_run = self._start_wandb()
@@ -327,6 +327,13 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         self.topk.commit(latest, new_name, evicted)
 
 
+def _module_to(module: torch.nn.Module, device: torch.device) -> None:
+    """``module.to(device)``, skipped when every tensor is already there."""
+    tensors = [*module.parameters(), *module.buffers()]
+    if any(t.device != device for t in tensors):
+        module.to(device)
+
+
 def _optimizer_to(optimizer: torch.optim.Optimizer, device: torch.device) -> None:
     """Move optimizer state (restored on the CPU) next to its parameters."""
     for state in optimizer.state.values():
@@ -350,9 +357,27 @@ def load_policy(
             "evaluate with use_ema=false"
         )
     policy = build_policy(cfg)
-    try:
-        policy.load_state_dict(checkpoint.state[key])
-    except RuntimeError as exc:
-        raise CheckpointError(f"{source} does not fit the requested config: {exc}") from None
+    problems = state_dict_mismatch(policy.state_dict(), checkpoint.state[key])
+    if problems:
+        raise CheckpointError(f"{source} does not fit the requested config: {problems}")
+    policy.load_state_dict(checkpoint.state[key])
     policy.eval()
     return policy
+
+
+def state_dict_mismatch(expected: dict, found: dict, show: int = 3) -> str:
+    """A short account of how ``found`` differs from ``expected`` ('' when it fits)."""
+    missing = [k for k in expected if k not in found]
+    # A fresh policy's normalizer has no fields yet; loading creates them.
+    unexpected = [k for k in found if k not in expected and not k.startswith("normalizer.")]
+    resized = [
+        f"{k} (checkpoint {list(found[k].shape)}, config {list(expected[k].shape)})"
+        for k in expected
+        if k in found and tuple(found[k].shape) != tuple(expected[k].shape)
+    ]
+    parts = []
+    for label, items in (("missing", missing), ("unexpected", unexpected), ("resized", resized)):
+        if items:
+            more = f" and {len(items) - show} more" if len(items) > show else ""
+            parts.append(f"{len(items)} {label}: " + ", ".join(items[:show]) + more)
+    return "; ".join(parts)

@@ -50,6 +50,8 @@ class SingleFieldLinearNormalizer(nn.Module):
         self.register_buffer("clip_max", torch.tensor(float("inf")))
         # How many normalized values were clipped since creation / reset (not saved).
         self.register_buffer("n_clipped", torch.zeros((), dtype=torch.int64), persistent=False)
+        # Host-side copy of "are clip bounds set", so normalize never syncs a GPU to check.
+        self._clipping = False
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -129,6 +131,7 @@ class SingleFieldLinearNormalizer(nn.Module):
                 raise ValueError(f"clip_margin must be >= 0, found {clip_margin}")
             self.clip_min = torch.tensor(output_min - clip_margin, device=self.scale.device)
             self.clip_max = torch.tensor(output_max + clip_margin, device=self.scale.device)
+        self._clipping = clip_margin is not None
         return self
 
     def _set_buffers(self, **values: torch.Tensor) -> None:
@@ -145,7 +148,7 @@ class SingleFieldLinearNormalizer(nn.Module):
         x = _as_tensor(x)
         scale, offset = self._params(x)
         y = x * scale + offset
-        if torch.isfinite(self.clip_min) or torch.isfinite(self.clip_max):
+        if self._clipping:
             lo, hi = self.clip_min.to(y.device, y.dtype), self.clip_max.to(y.device, y.dtype)
             # Accumulate on-device: no host sync per batch.
             self.n_clipped += ((y < lo) | (y > hi)).sum().to(self.n_clipped.device)
@@ -199,6 +202,7 @@ class SingleFieldLinearNormalizer(nn.Module):
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errs
         )
+        self._clipping = bool(torch.isfinite(self.clip_min) | torch.isfinite(self.clip_max))
 
 
 class LinearNormalizer(nn.Module):

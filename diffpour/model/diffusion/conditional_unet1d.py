@@ -184,6 +184,12 @@ class ConditionalUnet1D(nn.Module):
             )
         return t.expand(batch_size)
 
+    def embed_timestep(self, timestep, batch_size: int, device: torch.device) -> torch.Tensor:
+        sinusoid = self.diffusion_step_encoder[0](self._timesteps(timestep, batch_size, device))
+        # The sinusoid is computed in float32; the MLP runs in the weights' dtype.
+        mlp = self.diffusion_step_encoder[1:]
+        return mlp(sinusoid.to(self.diffusion_step_encoder[1].weight.dtype))
+
     def _check_sample(self, sample: torch.Tensor) -> None:
         if sample.ndim != 3 or sample.shape[-1] != self.input_dim:
             raise ValueError(
@@ -237,9 +243,7 @@ class ConditionalUnet1D(nn.Module):
         """
         self._check_sample(sample)
         batch_size = sample.shape[0]
-        step_feature = self.diffusion_step_encoder(
-            self._timesteps(timestep, batch_size, sample.device)
-        ).to(sample.dtype)
+        step_feature = self.embed_timestep(timestep, batch_size, sample.device).to(sample.dtype)
 
         blocks = self.residual_blocks()
         if cond_cache is not None:

@@ -201,7 +201,15 @@ class ResNetEncoder(nn.Module):
         self.pretrained = pretrained
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.head(self.backbone.forward_features(x))
+        feature_map = self.backbone.forward_features(x)
+        if isinstance(self.head, SpatialSoftmax) and feature_map.shape[-2:].numel() == 1:
+            # A softmax over one position is constant: no signal, no gradient.
+            raise ValueError(
+                f"images of {x.shape[-2]}x{x.shape[-1]} give a 1x1 feature map, on which "
+                "spatial-softmax keypoints are constant; use images larger than 32x32 "
+                "(after cropping) or head='avgpool'"
+            )
+        return self.head(feature_map)
 
 
 class _GlobalAvgPool(nn.Module):

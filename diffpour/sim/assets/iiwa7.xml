@@ -16,7 +16,7 @@
   included. A payload (container, grains) is held by the servo's stiffness alone.
 
   The gripper: two fingers on slide joints coupled by an equality, 25 mm travel each
-  (50 mm stroke). Long 3D-printed-style fingers give a jaw gap of 95 mm open and 45 mm
+  (50 mm stroke). Long 3D-printed-style fingers give a jaw gap of 105 mm open and 55 mm
   closed. One position actuator drives both (ctrl in metres of finger travel, 0 open).
   TCP site "tcp": the centre between the finger pads; its z axis is the approach direction,
   its y axis the closing direction.
@@ -25,8 +25,8 @@
 -->
 <mujoco model="iiwa7">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.004" integrator="implicitfast" solver="CG" iterations="20"
-          jacobian="sparse" gravity="0 0 -9.81"/>
+  <option timestep="0.004" integrator="implicitfast" solver="CG" iterations="50"
+          jacobian="sparse" cone="elliptic" gravity="0 0 -9.81"/>
 
   <default>
     <default class="iiwa">
@@ -45,7 +45,7 @@
       <joint type="slide" axis="0 1 0" range="0 0.025" damping="20" armature="0.5"
              frictionloss="0.5" actuatorgravcomp="true"/>
       <default class="finger_pad">
-        <geom type="box" size="0.02 0.004 0.035" condim="4" friction="1.2 0.02 0.001"
+        <geom type="box" size="0.02 0.004 0.035" condim="4" friction="1.5 0.02 0.001"
               solref="0.004 1" solimp="0.95 0.99 0.001" rgba="0.3 0.3 0.32 1"/>
       </default>
     </default>
@@ -106,13 +106,13 @@
                       <camera name="wrist_camera" pos="0.075 0 0.03" fovy="70"
                               xyaxes="0 1 0 0.866 0 0.5"/>
                       <site name="tcp" pos="0 0 0.155" size="0.006" group="3"/>
-                      <body name="finger_left" pos="0 0.0535 0.09" gravcomp="1">
+                      <body name="finger_left" pos="0 0.0585 0.09" gravcomp="1">
                         <inertial pos="0 0 0.05" mass="0.07" diaginertia="3e-5 3e-5 1e-5"/>
                         <joint name="finger_left" axis="0 -1 0"/>
                         <geom type="box" size="0.012 0.006 0.03" pos="0 0.004 0.03"/>
                         <geom name="pad_left" class="finger_pad" pos="0 -0.002 0.065"/>
                       </body>
-                      <body name="finger_right" pos="0 -0.0535 0.09" gravcomp="1">
+                      <body name="finger_right" pos="0 -0.0585 0.09" gravcomp="1">
                         <inertial pos="0 0 0.05" mass="0.07" diaginertia="3e-5 3e-5 1e-5"/>
                         <joint name="finger_right" axis="0 1 0"/>
                         <geom type="box" size="0.012 0.006 0.03" pos="0 -0.004 0.03"/>
@@ -148,7 +148,8 @@
     <position name="A5" class="iiwa_wrist" joint="A5"/>
     <position name="A6" class="iiwa_wrist" joint="A6"/>
     <position name="A7" class="iiwa_wrist" joint="A7"/>
-    <position name="gripper" class="gripper" joint="finger_left" kp="4000" dampratio="1.0"
-              ctrlrange="0 0.025" forcerange="-120 120"/>
+    <!-- stiff servo with a force limit: squeezes any container with ~80 N, like Hand-E -->
+    <position name="gripper" class="gripper" joint="finger_left" kp="20000" dampratio="1.0"
+              ctrlrange="0 0.025" forcerange="-80 80"/>
   </actuator>
 </mujoco>

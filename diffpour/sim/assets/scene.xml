@@ -6,19 +6,22 @@
   World frame: origin on the table surface between the two arm bases, x towards the table,
   z up. The LEFT arm stands at +y, the RIGHT arm at -y.
 
-  Solver and rendering settings measured for a CPU-only machine: CG, sparse Jacobian,
-  20 iterations, 4 ms step; no shadows, no multisampling.
+  Solver and rendering settings measured for a CPU-only machine: CG, sparse Jacobian, 4 ms
+  step, elliptic friction cones (with pyramidal cones the grain pile does not converge and
+  grains pop out of the cup), at most 50 iterations (with 20 a frictional grasp slips out
+  of the fingers; CG stops early once converged); no shadows, no multisampling, coarse
+  tessellation (rendering is CPU-bound here).
 -->
 <mujoco model="dual_iiwa_pouring">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.004" integrator="implicitfast" solver="CG" iterations="20"
-          jacobian="sparse" gravity="0 0 -9.81"/>
+  <option timestep="0.004" integrator="implicitfast" solver="CG" iterations="50"
+          jacobian="sparse" cone="elliptic" gravity="0 0 -9.81"/>
   <size memory="64M"/>
 
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6"/>
     <global offwidth="640" offheight="480"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5" specular="0.1 0.1 0.1"/>
+    <headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3" specular="0.05 0.05 0.05"/>
     <map znear="0.01"/>
   </visual>
 
@@ -32,9 +35,9 @@
   </asset>
 
   <worldbody>
-    <light name="key_light" pos="0.5 0.3 2.0" dir="0 0 -1" diffuse="0.6 0.6 0.6"
+    <light name="key_light" pos="0.5 0.3 2.0" dir="0 0 -1" diffuse="0.45 0.45 0.45"
            castshadow="false"/>
-    <light name="fill_light" pos="-0.5 -0.6 1.5" dir="0.6 0.4 -1" diffuse="0.25 0.25 0.25"
+    <light name="fill_light" pos="-0.5 -0.6 1.5" dir="0.6 0.4 -1" diffuse="0.2 0.2 0.2"
            castshadow="false"/>
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.75" material="floor_mat"
           contype="1" conaffinity="1"/>
@@ -43,7 +46,7 @@
           material="table_mat" contype="1" conaffinity="1" friction="0.8 0.01 0.001"/>
     <geom name="bench" type="box" size="0.12 0.6 0.01" pos="0.0 0 0.01" material="bench_mat"
           contype="0" conaffinity="0"/>
-    <camera name="camera_0" pos="0.35 0 1.25" xyaxes="0 -1 0 0.981 0 0.196" fovy="45"/>
+    <camera name="camera_0" pos="0.45 0 1.15" xyaxes="0 -1 0 0.982 0 0.188" fovy="50"/>
 
     <frame name="left_mount" pos="0 0.4 0.02">
       <attach model="iiwa" body="link_0" prefix="left/"/>

@@ -1,0 +1,66 @@
+"""Event-time error of the torque segmentation against the simulator's ground-truth phases.
+
+    python benchmarks/bench_force_segmentation.py [--dataset PATH] [--n-episodes 30]
+
+Uses the simulated dataset at --dataset (collected with the scripted expert when missing) and
+prints, per detector and event, the median and 90th-percentile |t_detected - t_true| over the
+episodes and how many events were found.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.force.demo_data import ensure_demo_dataset
+from diffpour.force.evaluation import segmentation_errors
+from diffpour.force.segmentation import EVENT_NAMES, METHODS, SegmentationConfig
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _fmt(value: float | None) -> str:
+    return f"{value:8.2f}" if value is not None else f"{'-':>8s}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", default=str(REPO / "data" / "bench_force_sim.zarr"))
+    parser.add_argument("--n-episodes", type=int, default=30)
+    parser.add_argument("--json", default=None, help="also write the figures to this file")
+    args = parser.parse_args()
+    path, made_by = ensure_demo_dataset(args.dataset, args.n_episodes, source="sim", seed=1000)
+    rb = ReplayBuffer.open(path, mode="r")
+    conf = OmegaConf.load(REPO / "conf" / "segment.yaml")
+    cfg = SegmentationConfig.from_mapping(OmegaConf.to_container(conf.segmentation))
+    idle = list(conf.ground_truth.idle_phases)
+    pour = list(conf.ground_truth.pour_phases)
+    print(f"dataset {path} ({made_by}): {rb.n_episodes} episodes; ground truth idle={idle} "
+          f"pour={pour}")
+    report = {"dataset": str(path), "n_episodes": rb.n_episodes, "methods": {}}
+    for method in METHODS:
+        errors = segmentation_errors(rb, cfg, method, idle, pour)
+        report["methods"][method] = {}
+        print(f"\n{method}: event-time error [s] over {len(errors)} episodes")
+        print(f"  {'event':14s} {'found':>7s} {'median':>8s} {'p90':>8s} {'max':>8s}")
+        for k, name in enumerate(EVENT_NAMES):
+            col = errors[:, k]
+            ok = col[np.isfinite(col)]
+            stats = {
+                "found": int(len(ok)),
+                "median_s": float(np.median(ok)) if len(ok) else None,
+                "p90_s": float(np.percentile(ok, 90)) if len(ok) else None,
+                "max_s": float(np.max(ok)) if len(ok) else None,
+            }
+            report["methods"][method][name] = stats
+            print(f"  {name:14s} {stats['found']:>3d}/{len(col):<3d} "
+                  f"{_fmt(stats['median_s'])} {_fmt(stats['p90_s'])} {_fmt(stats['max_s'])}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,8 @@
+# @package policy.obs_encoder.rgb_model
+# ResNet-18 per camera, GroupNorm instead of BatchNorm, 32 spatial-softmax keypoints (64 features).
+_target_: diffpour.model.vision.resnet.get_resnet
+name: resnet18
+weights: null   # path of a torchvision-format state dict to start from pretrained weights
+norm: group
+head: spatial_softmax
+num_keypoints: 32

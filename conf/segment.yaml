@@ -1,0 +1,36 @@
+# Key-event segmentation of demonstrations from joint torque:
+#   python -m diffpour.force.segment dataset=data/sim_pouring.zarr
+# writes <output_dir>/events/episode_XXXX.json, plots/episode_XXXX.png and events.json.
+dataset: ???
+output_dir: null  # null: the Hydra run directory
+method: joint  # joint (one joint's torque) | multi_joint (synchronized extrema)
+episodes: null  # list of episode indices; null: all
+plot: true
+
+segmentation:
+  arm: left  # the pouring arm
+  joint: 7  # 1-based joint read by the single-joint detector
+  joints: [1, 2, 3, 4, 5, 6, 7]  # joints of the multi-joint detector
+  smoothing: savgol  # savgol | gaussian | none
+  smoothing_window_s: 0.7
+  signal: torque  # torque (its extrema) | rate (peaks of |d torque / dt|)
+  polarity: both  # both | max | min
+  prominence: 0.1  # fraction of the smoothed signal's 1..99 % range
+  min_prominence: 0.05  # absolute floor [Nm]
+  min_distance_s: 1.0
+  n_events: 3
+  sync_tolerance_s: 0.5
+  min_joints: 2
+  default_dt: 0.1  # step length when a dataset has no timestamps
+
+# Ground truth from data/phase (simulated datasets). Phases by name (looked up in the
+# dataset's attrs["phase_names"]) or by id.
+ground_truth:
+  idle_phases: [0]
+  pour_phases: [1]
+
+hydra:
+  run:
+    dir: outputs/segment/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

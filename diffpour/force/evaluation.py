@@ -1,0 +1,123 @@
+"""Scores of the force analysis against a simulated dataset's ground truth.
+
+- :func:`segmentation_errors`: event-time errors of a detector over episodes;
+- :func:`payload_errors`: the held mass from the residual joint torque (and, for comparison,
+  from the estimated wrench) against the true mass during the pour.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from diffpour.force.ground_truth import container_mass, true_held_mass
+from diffpour.force.payload import estimate_held_mass
+from diffpour.force.segmentation import (
+    SegmentationConfig,
+    event_time_errors,
+    ground_truth_events,
+    resolve_phase_ids,
+    segment_episode,
+)
+from diffpour.force.wrench import mass_from_wrench, mass_increment_indices, mass_table_from_wrench
+
+
+def truth_events_of(replay_buffer, episode: dict, idle_phases: Sequence, pour_phases: Sequence):
+    """Ground-truth events of an episode from its ``phase`` labels (names or ids)."""
+    names = replay_buffer.attrs.get("phase_names")
+    t = np.asarray(episode["timestamp"], dtype=np.float64)
+    return ground_truth_events(episode["phase"], t - t[0],
+                               resolve_phase_ids(idle_phases, names),
+                               resolve_phase_ids(pour_phases, names))
+
+
+def segmentation_errors(replay_buffer, cfg: SegmentationConfig, method: str,
+                        idle_phases: Sequence, pour_phases: Sequence,
+                        episodes: Sequence[int] | None = None) -> np.ndarray:
+    """|t_detected - t_true| (E, 3) [s] per episode and event; NaN where one is missing."""
+    if "phase" not in replay_buffer:
+        raise ValueError("segmentation_errors needs ground-truth 'data/phase' in the dataset")
+    chosen = range(replay_buffer.n_episodes) if episodes is None else episodes
+    errors = []
+    for i in chosen:
+        episode = replay_buffer.get_episode(i, keys=["joint_torque", "timestamp", "phase"])
+        seg = segment_episode(episode, cfg, method, i)
+        errors.append(event_time_errors(seg.events,
+                                        truth_events_of(replay_buffer, episode, idle_phases,
+                                                        pour_phases)))
+    return np.array(errors).reshape(-1, 3)
+
+
+@dataclass
+class PayloadScore:
+    """Errors of one episode's pour (all relative errors as fractions)."""
+
+    held_mass_error: float  # mean |m_est - m_true| / m_true, held mass (container + grains)
+    grain_mass_error: float  # mean |g_est - g_true| / g_true where g_true >= min_fill share
+    grain_mass_error_of_fill: float  # mean |g_est - g_true| / initial fill
+    increment_error: float  # Table 5.1 style: dm over equal true-mass increments
+    wrench_held_mass_error: float  # the same as held_mass_error from the estimated wrench
+    wrench_increment_error: float  # Table 5.1 style from the estimated wrench
+    n_steps: int
+
+
+def payload_errors(replay_buffer, episode_index: int, idle_phases: Sequence,
+                   pour_phases: Sequence, arm: str = "left", mode: str = "free_com",
+                   window: int = 5, increment_kg: float = 0.02,
+                   min_fill_share: float = 0.1) -> PayloadScore | None:
+    """Payload estimate from joint torques vs the true held mass during the pour (between the
+    ground-truth pour start and pour end); None if the episode has no usable ground truth."""
+    episode = replay_buffer.get_episode(episode_index)
+    truth = truth_events_of(replay_buffer, episode, idle_phases, pour_phases)
+    held = true_held_mass(episode, replay_buffer.attrs, episode_index, arm)
+    if held is None or not truth.found[1:].all():
+        return None
+    start, stop = int(truth.indices[1]), int(truth.indices[2])
+    pour = np.arange(start, stop)
+    pour = pour[held[pour] > 0]
+    if len(pour) < 2:
+        return None
+    estimate = estimate_held_mass(episode["robot_state"], episode["joint_torque"], arm,
+                                  mode=mode, window=window).mass
+    empty = container_mass(replay_buffer.attrs)
+    fill = float(held[pour[0]] - empty)
+    grains = held - empty
+    grains_est = estimate - empty
+    valid = pour[np.isfinite(estimate[pour])]
+    seen = valid[grains[valid] >= min_fill_share * fill]
+    score = {
+        "held_mass_error": _mean_rel(estimate[valid], held[valid]),
+        "grain_mass_error": _mean_rel(grains_est[seen], grains[seen]),
+        "grain_mass_error_of_fill": float(np.mean(np.abs(grains_est[valid] - grains[valid]))
+                                          / fill) if len(valid) and fill > 0 else np.nan,
+    }
+    samples = mass_increment_indices(held, increment_kg, start=int(pour[0]),
+                                     stop=int(pour[-1]) + 1)
+    score["increment_error"] = _increment_error(estimate, held, samples)
+    if "ee_wrench" in episode:
+        wrench_mass = mass_from_wrench(episode["ee_wrench"], arm)
+        score["wrench_held_mass_error"] = _mean_rel(wrench_mass[pour], held[pour])
+        score["wrench_increment_error"] = (
+            mass_table_from_wrench(episode["ee_wrench"], samples, held, arm).mean_error_pct
+            / 100.0 if len(samples) >= 2 else np.nan)
+    else:
+        score["wrench_held_mass_error"] = score["wrench_increment_error"] = np.nan
+    return PayloadScore(n_steps=len(valid), **score)
+
+
+def _mean_rel(estimate: np.ndarray, truth: np.ndarray) -> float:
+    if len(truth) == 0:
+        return float("nan")
+    return float(np.mean(np.abs(estimate - truth) / np.abs(truth)))
+
+
+def _increment_error(estimate: np.ndarray, truth: np.ndarray, samples: np.ndarray) -> float:
+    """Mean relative error of the mass change between successive samples."""
+    if len(samples) < 2:
+        return float("nan")
+    est = np.abs(np.diff(estimate[samples]))
+    true = np.abs(np.diff(truth[samples]))
+    ok = np.isfinite(est) & (true > 0)
+    return float(np.mean(np.abs(est[ok] - true[ok]) / true[ok])) if ok.any() else float("nan")

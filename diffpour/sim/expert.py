@@ -1,0 +1,361 @@
+"""Scripted expert for the pouring task: phase-based, IK-driven, slow like teleoperation.
+
+Order (thesis Table 5.2): the RIGHT arm reaches, grasps and lifts the empty target and holds
+it; the LEFT arm reaches, grasps and lifts the filled source, approaches the target, tilts
+about the source's lip until the grains flow, waits until the source is empty, turns
+upright and both arms return home. Every seed draws its own speeds, pour angle, pour
+duration and waypoints, so the demonstrations are multimodal.
+
+The expert reads the simulator's ground truth (container poses, grain counts) the way a
+teleoperator reads the scene, and outputs the env's 16-d action (joint targets from IK).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from enum import IntEnum
+
+import mujoco
+import numpy as np
+
+from diffpour.sim.pouring_env import ARMS, PouringEnv, grasp_rotation
+
+
+class Phase(IntEnum):
+    RIGHT_REACH = 0
+    RIGHT_GRASP = 1
+    RIGHT_LIFT = 2
+    LEFT_REACH = 3
+    LEFT_GRASP = 4
+    LEFT_LIFT = 5
+    APPROACH = 6
+    POUR = 7
+    WAIT = 8
+    UPRIGHT = 9
+    RETURN_HOME = 10
+    DONE = 11
+
+
+@dataclass(frozen=True)
+class ExpertParams:
+    """Per-seed style of the demonstrator."""
+
+    speed: float  # Cartesian speed [m/s]
+    turn_speed: float  # rotational speed [rad/s]
+    approach_pitch: float  # [rad], gripper tilted down while grasping
+    pregrasp_distance: float  # [m] stand-off along the approach axis
+    grasp_height: float  # fraction of the container height
+    close_time: float  # [s]
+    hold_xyz: tuple[float, float, float]  # where the right arm holds the target (centre)
+    lift_height: float  # [m] source lift above the target's rim
+    lip_offset: float  # [m] lip placed this far from the target axis towards the source
+    lip_height_start: float  # [m] lip above the target rim when upright
+    lip_height_pour: float  # [m] lip above the target rim when tilted
+    pour_angle: float  # [rad]
+    pour_time: float  # [s] to reach the pour angle
+    settle_wait: float  # [s] to wait once the source is empty
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator) -> ExpertParams:
+        return cls(
+            speed=float(rng.uniform(0.07, 0.12)),
+            turn_speed=float(rng.uniform(0.5, 0.8)),
+            approach_pitch=math.radians(rng.uniform(35.0, 45.0)),
+            pregrasp_distance=float(rng.uniform(0.07, 0.11)),
+            grasp_height=float(rng.uniform(0.45, 0.6)),
+            close_time=float(rng.uniform(0.6, 1.0)),
+            hold_xyz=(
+                float(rng.uniform(0.62, 0.68)),
+                float(rng.uniform(-0.10, -0.05)),
+                float(rng.uniform(0.10, 0.15)),
+            ),
+            lift_height=float(rng.uniform(0.05, 0.09)),
+            lip_offset=float(rng.uniform(0.0, 0.01)),
+            lip_height_start=float(rng.uniform(0.105, 0.125)),
+            lip_height_pour=float(rng.uniform(0.012, 0.025)),
+            pour_angle=math.radians(rng.uniform(115.0, 135.0)),
+            pour_time=float(rng.uniform(5.0, 8.0)),
+            settle_wait=float(rng.uniform(0.5, 1.5)),
+        )
+
+
+def min_jerk(s: float) -> float:
+    s = min(max(s, 0.0), 1.0)
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+def slerp(r0: np.ndarray, r1: np.ndarray, s: float) -> np.ndarray:
+    q0, q1 = np.empty(4), np.empty(4)
+    mujoco.mju_mat2Quat(q0, r0.reshape(-1))
+    mujoco.mju_mat2Quat(q1, r1.reshape(-1))
+    if np.dot(q0, q1) < 0:
+        q1 = -q1
+    dq = np.empty(4)
+    neg = np.empty(4)
+    mujoco.mju_negQuat(neg, q0)
+    mujoco.mju_mulQuat(dq, neg, q1)
+    vel = np.empty(3)
+    mujoco.mju_quat2Vel(vel, dq, 1.0)
+    step = np.empty(4)
+    mujoco.mju_axisAngle2Quat(step, vel / (np.linalg.norm(vel) + 1e-12), np.linalg.norm(vel) * s)
+    out = np.empty(4)
+    mujoco.mju_mulQuat(out, q0, step)
+    mat = np.empty(9)
+    mujoco.mju_quat2Mat(mat, out)
+    return mat.reshape(3, 3)
+
+
+def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    quat = np.empty(4)
+    mujoco.mju_axisAngle2Quat(quat, axis / np.linalg.norm(axis), angle)
+    mat = np.empty(9)
+    mujoco.mju_quat2Mat(mat, quat)
+    return mat.reshape(3, 3)
+
+
+def rotation_angle(r0: np.ndarray, r1: np.ndarray) -> float:
+    return float(math.acos(np.clip((np.trace(r0.T @ r1) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+class ScriptedExpert:
+    """Drives a PouringEnv; call ``act()`` once per control step until ``done``."""
+
+    def __init__(self, env: PouringEnv, seed: int | None = None):
+        self.env = env
+        self.rng = np.random.default_rng(None if seed is None else seed + 7919)
+        self.params = ExpertParams.sample(self.rng)
+        self.dt = env.control_dt
+        self.q_cmd = {arm: env.home_q[7 * k : 7 * k + 7].copy() for k, arm in enumerate(ARMS)}
+        self.grip = {"left": 0.0, "right": 0.0}
+        self.phase = Phase.RIGHT_REACH
+        self.done = False
+        self._script = self._run()
+
+    # -- low-level motion ----------------------------------------------------------------
+    def _action(self) -> np.ndarray:
+        return np.concatenate(
+            [self.q_cmd["left"], self.q_cmd["right"], [self.grip["left"], self.grip["right"]]]
+        )
+
+    def _tcp_cmd(self, arm: str) -> tuple[np.ndarray, np.ndarray]:
+        return self.env.ik[arm].forward(self.q_cmd[arm])
+
+    def _goto_pose(self, arm: str, pos: np.ndarray, rot: np.ndarray) -> None:
+        k = ARMS.index(arm)
+        rest = self.env.home_q[7 * k : 7 * k + 7]
+        q, _ = self.env.ik[arm].solve(pos, rot, self.q_cmd[arm], rest, max_iters=30)
+        self.q_cmd[arm] = q
+
+    def _duration(self, dist: float, angle: float, minimum: float = 1.0) -> float:
+        p = self.params
+        return max(minimum, dist / p.speed, angle / p.turn_speed)
+
+    def _move(self, arm: str, pos: np.ndarray, rot: np.ndarray, phase: Phase) -> Iterator:
+        self.phase = phase
+        pos0, rot0 = self._tcp_cmd(arm)
+        duration = self._duration(np.linalg.norm(pos - pos0), rotation_angle(rot0, rot))
+        n = max(1, round(duration / self.dt))
+        for i in range(1, n + 1):
+            s = min_jerk(i / n)
+            self._goto_pose(arm, pos0 + s * (pos - pos0), slerp(rot0, rot, s))
+            yield
+
+    def _move_joints(self, arm: str, q_goal: np.ndarray, phase: Phase, duration: float) -> Iterator:
+        self.phase = phase
+        q0 = self.q_cmd[arm].copy()
+        n = max(1, round(duration / self.dt))
+        for i in range(1, n + 1):
+            self.q_cmd[arm] = q0 + min_jerk(i / n) * (q_goal - q0)
+            yield
+
+    def _gripper(self, arm: str, goal: float, phase: Phase, hold: float) -> Iterator:
+        self.phase = phase
+        g0 = self.grip[arm]
+        n = max(1, round(self.params.close_time / self.dt))
+        for i in range(1, n + 1):
+            self.grip[arm] = g0 + (goal - g0) * (i / n)
+            yield
+        yield from self._wait(phase, hold)
+
+    def _wait(self, phase: Phase, seconds: float) -> Iterator:
+        self.phase = phase
+        for _ in range(max(1, round(seconds / self.dt))):
+            yield
+
+    # -- task geometry -------------------------------------------------------------------
+    def _container_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        return self.env._pose(name)
+
+    def _grasp_pose(self, arm: str, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(TCP position, rotation, approach axis) for a side grasp of a standing container."""
+        geom = getattr(self.env.config.scene, name)
+        centre, _ = self._container_pose(name)
+        base = self.env.data.xpos[self.env.model.body(f"{arm}/link_0").id]
+        yaw = math.atan2(centre[1] - base[1], centre[0] - base[0])
+        rot = grasp_rotation(yaw, self.params.approach_pitch)
+        pos = centre + np.array([0.0, 0.0, self.params.grasp_height * geom.height])
+        return pos, rot, rot[:, 2]
+
+    def _reach_and_grasp(self, arm: str, name: str, reach: Phase, grasp: Phase) -> Iterator:
+        pos, rot, approach = self._grasp_pose(arm, name)
+        pre = pos - self.params.pregrasp_distance * approach + np.array([0.0, 0.0, 0.03])
+        yield from self._move(arm, pre, rot, reach)
+        yield from self._move(arm, pos, rot, reach)
+        yield from self._gripper(arm, 1.0, grasp, hold=0.5)
+
+    def _relative(self, arm: str, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """The container pose in the commanded TCP frame (the grasp as it actually is)."""
+        c_pos, c_rot = self._container_pose(name)
+        t_pos, t_rot = self.env.tcp_pose(arm)
+        return t_rot.T @ (c_pos - t_pos), t_rot.T @ c_rot
+
+    def _tcp_for_container(self, rel, c_pos, c_rot) -> tuple[np.ndarray, np.ndarray]:
+        rel_pos, rel_rot = rel
+        t_rot = c_rot @ rel_rot.T
+        return c_pos - t_rot @ rel_pos, t_rot
+
+    # -- the script ----------------------------------------------------------------------
+    def _run(self) -> Iterator:
+        p = self.params
+        src_geom = self.env.config.scene.source
+        tgt_geom = self.env.config.scene.target
+
+        # Right arm: grasp the empty target and hold it up in the middle.
+        yield from self._reach_and_grasp("right", "target", Phase.RIGHT_REACH, Phase.RIGHT_GRASP)
+        rel_t = self._relative("right", "target")
+        t_pos, t_rot = self._container_pose("target")
+        up = t_pos + np.array([0.0, 0.0, 0.05])
+        yield from self._move("right", *self._tcp_for_container(rel_t, up, t_rot), Phase.RIGHT_LIFT)
+        hold = np.array(p.hold_xyz)
+        yield from self._move("right", *self._tcp_for_container(rel_t, hold, t_rot),
+                              Phase.RIGHT_LIFT)
+        yield from self._wait(Phase.RIGHT_LIFT, 0.5)
+
+        # Left arm: grasp the filled source and lift it above the target's rim.
+        yield from self._reach_and_grasp("left", "source", Phase.LEFT_REACH, Phase.LEFT_GRASP)
+        rel_s = self._relative("left", "source")
+        s_pos, s_rot = self._container_pose("source")
+        tgt_pos, tgt_rot = self._container_pose("target")
+        rim_z = tgt_pos[2] + tgt_rot[2, 2] * tgt_geom.height
+        lift = np.array([s_pos[0], s_pos[1], rim_z + p.lift_height + 0.02])
+        yield from self._move("left", *self._tcp_for_container(rel_s, lift, s_rot),
+                              Phase.LEFT_LIFT)
+
+        # Geometry of the pour: tilt about a horizontal axis, pivoting on the source's lip.
+        rel_s = self._relative("left", "source")
+        s_pos, s_rot = self._container_pose("source")
+        towards = tgt_pos[:2] - s_pos[:2]
+        towards = np.array([*towards / np.linalg.norm(towards), 0.0])
+        tilt_axis = np.cross([0.0, 0.0, 1.0], towards)
+        lip_offset = s_rot[:, 2] * src_geom.height + towards * src_geom.outer_radius
+        target_axis = tgt_pos[:2] - towards[:2] * p.lip_offset
+
+        def pour_pose(angle: float):
+            frac = min(1.0, angle / (0.6 * p.pour_angle))
+            height = p.lip_height_start + frac * (p.lip_height_pour - p.lip_height_start)
+            lip = np.array([target_axis[0], target_axis[1], rim_z + height])
+            rot = axis_rotation(tilt_axis, angle)
+            return self._tcp_for_container(rel_s, lip - rot @ lip_offset, rot @ s_rot)
+
+        yield from self._move("left", *pour_pose(0.0), Phase.APPROACH)
+        yield from self._wait(Phase.APPROACH, 0.3)
+
+        # Tilt briskly until just before the grains start to flow, then slowly.
+        self.phase = Phase.POUR
+        onset = math.radians(55.0)
+        n_fast = max(1, round(0.3 * p.pour_time / self.dt))
+        n_slow = max(1, round(0.7 * p.pour_time / self.dt))
+        for i in range(1, n_fast + 1):
+            self._goto_pose("left", *pour_pose(onset * min_jerk(i / n_fast)))
+            yield
+        for i in range(1, n_slow + 1):
+            s = i / n_slow
+            self._goto_pose("left", *pour_pose(onset + (p.pour_angle - onset) * s))
+            yield
+
+        # Wait until the source is empty and nothing is in the air; tilt further if needed.
+        angle = p.pour_angle
+        for extra in (0.0, math.radians(10.0), math.radians(20.0)):
+            if extra:
+                angle = p.pour_angle + extra
+                yield from self._move("left", *pour_pose(angle), Phase.WAIT)
+            if (yield from self._wait_until_empty(timeout=6.0)):
+                break
+        yield from self._wait(Phase.WAIT, p.settle_wait)
+
+        n = max(1, round(0.7 * p.pour_time / self.dt))
+        self.phase = Phase.UPRIGHT
+        for i in range(1, n + 1):
+            self._goto_pose("left", *pour_pose(angle * (1.0 - min_jerk(i / n))))
+            yield
+        # Back off the target before heading home.
+        s_pos, s_rot = self._container_pose("source")
+        back = s_pos + np.array([0.0, 0.0, 0.04]) - towards * 0.08
+        yield from self._move("left", *self._tcp_for_container(rel_s, back, s_rot), Phase.UPRIGHT)
+
+        for arm in ARMS:
+            k = ARMS.index(arm)
+            home = self.env.home_q[7 * k : 7 * k + 7]
+            home_pos, home_rot = self.env.ik[arm].forward(home)
+            yield from self._move(arm, home_pos, home_rot, Phase.RETURN_HOME)
+            yield from self._move_joints(arm, home, Phase.RETURN_HOME, 1.0)
+        self.phase = Phase.DONE
+
+    def _wait_until_empty(self, timeout: float):
+        self.phase = Phase.WAIT
+        quiet = 0
+        for _ in range(round(timeout / self.dt)):
+            g = self.env.info()["grains"]
+            quiet = quiet + 1 if g["source"] == 0 and g["flight"] == 0 else 0
+            if quiet * self.dt >= 0.5:
+                return True
+            yield
+        return False
+
+    def act(self) -> np.ndarray:
+        """The next action; after the script ends it holds the last command."""
+        if not self.done:
+            try:
+                next(self._script)
+            except StopIteration:
+                self.done = True
+        self.env.set_phase(int(self.phase))
+        return self._action()
+
+
+def run_expert_episode(env: PouringEnv, seed: int, max_steps: int | None = None,
+                       record: bool = True, linger_steps: int = 10):
+    """Runs one demonstration; returns (success, info, steps) with steps a list of dicts.
+
+    Each step holds the observation the action was chosen from, the action, the expert's
+    phase, the grain counts and the object poses.
+    """
+    obs = env.reset(seed=seed)
+    expert = ScriptedExpert(env, seed=seed)
+    max_steps = max_steps or env.config.max_steps
+    steps = []
+    info = env.info()
+    lingered = 0
+    for _ in range(max_steps):
+        action = expert.act()
+        if record:
+            g = info["grains"]
+            steps.append({
+                **obs,
+                "action": action.astype(np.float32),
+                "phase": int(expert.phase),
+                "grains_source": g["source"],
+                "grains_target": g["target"],
+                "grains_spilled": g["spilled"],
+                "object_state": info["object_state"],
+            })
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+        if expert.done:
+            lingered += 1
+            if lingered >= linger_steps:
+                break
+    return bool(info["success"]), info, steps

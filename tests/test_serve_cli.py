@@ -1,0 +1,126 @@
+"""Serving a checkpoint written by the training workspace, in process and through the CLI."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from diffpour.common.checkpoint import CheckpointError, load_checkpoint
+from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.dataset.pouring_image_dataset import PouringImageDataset, frames_to_tensor
+from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+from diffpour.real_world.policy_client import PolicyClient
+from diffpour.real_world.policy_server import PolicyServer
+from diffpour.workspace.base_workspace import config_from_checkpoint
+from diffpour.workspace.config_util import apply_obs_variant
+from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
+    TrainDiffusionUnetHybridWorkspace,
+    load_policy,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A single-view checkpoint of the training workspace (normaliser fitted, no training)."""
+    root = tmp_path_factory.mktemp("serve_cli")
+    store = write_synthetic_pouring_dataset(
+        root / "demo.zarr", n_episodes=2, episode_length=12, image_shape=(48, 64),
+        cameras=("camera_0",), seed=2,
+    )
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose(
+            "train_diffusion_unet_hybrid",
+            overrides=["+experiment=tiny", "obs=single_view", f"task.dataset_path={store}",
+                       "task.dataset.val_ratio=0.0", "policy.num_inference_steps=3"],
+        )
+    apply_obs_variant(cfg)
+    workspace = TrainDiffusionUnetHybridWorkspace(cfg, output_dir=root / "run")
+    dataset = PouringImageDataset(store, cfg.shape_meta, horizon=cfg.horizon,
+                                  n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps)
+    normalizer = dataset.get_normalizer()
+    workspace.model.set_normalizer(normalizer)
+    workspace.ema_model.set_normalizer(normalizer)
+    return workspace.save_checkpoint(), ReplayBuffer.open(store)
+
+
+def observation(rb, t):
+    return {"camera_0": np.asarray(rb["camera_0"][t]),
+            "robot_state": np.asarray(rb["robot_state"][t]),
+            "timestamp": np.float64(rb["timestamp"][t])}
+
+
+def expected_action(path, rb, t, seed):
+    ckpt = load_checkpoint(path)
+    policy = load_policy(ckpt, config_from_checkpoint(ckpt), use_ema=True)
+    frames = np.stack([rb["camera_0"][t]] * 3)
+    state = np.stack([rb["robot_state"][t]] * 3).astype(np.float32)
+    batch = {"camera_0": frames_to_tensor(frames, (48, 64))[None],
+             "robot_state": torch.from_numpy(state)[None]}
+    out = policy.predict_action(batch, generator=torch.Generator().manual_seed(seed))
+    return out["action"][0].numpy()
+
+
+def test_server_from_checkpoint_serves_the_ema_policy(checkpoint):
+    path, rb = checkpoint
+    with PolicyServer.from_checkpoint(path, device="cpu", port=0) as server:
+        with PolicyClient(*server.address, timeout=10.0) as client:
+            info = client.hello()
+            assert sorted(info["shape_meta"]["obs"]) == ["camera_0", "robot_state"]
+            assert info["obs_format"]["camera_0"]["shape"] == [48, 64, 3]
+            assert info["num_inference_steps"] == 3 and info["control_hz"] == 10.0
+            assert str(path) in info["policy"]
+            actions, _ = client.act(observation(rb, 4), seed=21)
+    np.testing.assert_array_equal(actions, expected_action(path, rb, 4, seed=21))
+
+
+def test_missing_checkpoint_is_named(tmp_path):
+    with pytest.raises(CheckpointError, match=f"checkpoint {tmp_path / 'nope.ckpt'}: no such"):
+        PolicyServer.from_checkpoint(tmp_path / "nope.ckpt")
+
+
+def test_cli_serves_on_an_ephemeral_port_and_stops_on_sigint(checkpoint, tmp_path):
+    path, rb = checkpoint
+    env = dict(os.environ, HYDRA_FULL_ERROR="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "diffpour.real_world.serve_policy", f"checkpoint={path}",
+         "port=0", "device=cpu", "seed=4", "num_inference_steps=2",
+         f"hydra.run.dir={tmp_path / 'serve'}"],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        lines = []
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if line.startswith("policy server listening on "):
+                break
+        assert lines and lines[-1].startswith("policy server listening on 127.0.0.1:"), lines
+        port = int(lines[-1].split()[4].rsplit(":", 1)[1])
+        with PolicyClient("127.0.0.1", port, timeout=30.0) as client:
+            info = client.hello()
+            assert info["num_inference_steps"] == 2
+            first, reply = client.act(observation(rb, 0))
+            client.reset()
+            again, _ = client.act(observation(rb, 0))
+        assert first.shape == (6, 16) and reply["num_inference_steps"] == 2
+        np.testing.assert_array_equal(first, again)  # seed=4: each session/episode reseeds
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+        assert proc.returncode == 0, out
+        assert "policy server stopped" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

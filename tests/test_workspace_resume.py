@@ -1,0 +1,131 @@
+"""Resuming a run: split training equals straight training, and SIGKILL never corrupts it."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from diffpour.common.checkpoint import PAUSE_ENV, load_checkpoint
+from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
+    LOG_FILE,
+    TrainDiffusionUnetHybridWorkspace,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def dataset_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "pouring.zarr"
+    return write_synthetic_pouring_dataset(path, n_episodes=4, episode_length=24,
+                                           image_shape=(48, 64), seed=3)
+
+
+@pytest.fixture
+def deterministic():
+    yield
+    torch.use_deterministic_algorithms(False)
+
+
+def _config(dataset_path, *overrides):
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        return compose(
+            config_name="train_diffusion_unet_hybrid",
+            overrides=[
+                "+experiment=tiny",
+                f"task.dataset_path={dataset_path}",
+                "logging.mode=disabled",
+                "training.deterministic=true",
+                "training.num_epochs=4",
+                "training.checkpoint_every=1",
+                "training.sample_every=2",
+                *overrides,
+            ],
+        )
+
+
+def _train(dataset_path, output_dir, *overrides):
+    workspace = TrainDiffusionUnetHybridWorkspace(
+        _config(dataset_path, *overrides), output_dir=output_dir
+    )
+    workspace.run()
+    return load_checkpoint(Path(output_dir) / "checkpoints" / "latest.ckpt").state
+
+
+def _losses(output_dir):
+    lines = (Path(output_dir) / LOG_FILE).read_text().splitlines()
+    return [(r["global_step"], r["train_loss"]) for r in map(json.loads, lines)]
+
+
+def test_split_run_ends_where_the_straight_run_ends(tmp_path, dataset_path, deterministic):
+    straight = _train(dataset_path, tmp_path / "straight")
+
+    first_half = _train(dataset_path, tmp_path / "split", "training.max_epochs_per_run=2")
+    assert first_half["counters"]["epoch"] == 2
+    resumed = _train(dataset_path, tmp_path / "split")
+    assert resumed["counters"] == straight["counters"] == {"epoch": 4, "global_step": 12}
+
+    for part in ("model", "ema_model"):
+        assert straight[part].keys() == resumed[part].keys()
+        for key, value in straight[part].items():
+            assert torch.equal(value, resumed[part][key]), f"{part}.{key} differs"
+    assert straight["lr_scheduler"]["last_epoch"] == resumed["lr_scheduler"]["last_epoch"]
+    assert straight["topk"]["entries"] == resumed["topk"]["entries"]
+    # The JSON log holds one history, identical to the straight run's.
+    assert _losses(tmp_path / "split") == _losses(tmp_path / "straight")
+
+
+def _start_training(dataset_path, run_dir, env):
+    cmd = [
+        sys.executable, "train.py", "+experiment=tiny", f"task.dataset_path={dataset_path}",
+        f"hydra.run.dir={run_dir}", "logging.mode=disabled", "training.num_epochs=3",
+    ]
+    return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def test_sigkill_during_a_checkpoint_write_resumes_from_the_last_complete_one(
+    tmp_path, dataset_path
+):
+    run_dir = tmp_path / "run"
+    marker = tmp_path / "paused_in_save"
+    env = {**os.environ, PAUSE_ENV: f"{marker}:2"}  # pause in the second save (epoch 2)
+    proc = _start_training(dataset_path, run_dir, env)
+    try:
+        deadline = time.monotonic() + 240
+        while not marker.exists():
+            if proc.poll() is not None:
+                pytest.fail(f"training ended before the checkpoint write:\n{proc.stdout.read()}")
+            if time.monotonic() > deadline:
+                pytest.fail("training never reached the second checkpoint write")
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+
+    checkpoints = run_dir / "checkpoints"
+    partial = list(checkpoints.glob(".latest.ckpt.*.tmp"))
+    assert len(partial) == 1 and partial[0].stat().st_size > 0, "killed inside the write"
+    assert load_checkpoint(checkpoints / "latest.ckpt").state["counters"]["epoch"] == 1
+
+    env.pop(PAUSE_ENV)
+    proc = _start_training(dataset_path, run_dir, env)
+    output, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 0, output
+    assert "Resuming from" in output and "(epoch 1," in output
+    assert load_checkpoint(checkpoints / "latest.ckpt").state["counters"]["epoch"] == 3
+    assert not list(checkpoints.glob(".*.tmp"))
+    steps = [step for step, _ in _losses(run_dir)]
+    assert steps == list(range(9)), "every step logged exactly once"

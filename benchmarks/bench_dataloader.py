@@ -82,7 +82,20 @@ def frame_costs(path: Path, n_decode: int) -> dict[str, float]:
     }
 
 
-def loader_rate(ds: PouringImageDataset, workers: int, batch: int, n_batches: int) -> float:
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process and of its finished children (workers)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def loader_rate(
+    ds: PouringImageDataset, workers: int, batch: int, n_batches: int
+) -> tuple[float, float]:
+    """(wall-clock samples/s, CPU ms per sample). The CPU cost includes the workers (they
+    are joined before it is read) and the untimed first batch; on a shared machine it is
+    the figure that does not depend on what else runs."""
+    cpu0 = _cpu_seconds()
     loader = torch.utils.data.DataLoader(
         ds,
         batch_size=batch,
@@ -92,7 +105,7 @@ def loader_rate(ds: PouringImageDataset, workers: int, batch: int, n_batches: in
         generator=torch.Generator().manual_seed(0),
     )
     it = iter(loader)
-    next(it)  # worker start-up and first fetch are not throughput
+    n_total = next(it)["action"].shape[0]  # worker start-up and first fetch: not timed
     t0 = time.perf_counter()
     n = 0
     for _ in range(n_batches):
@@ -102,8 +115,9 @@ def loader_rate(ds: PouringImageDataset, workers: int, batch: int, n_batches: in
             break
         n += b["action"].shape[0]
     rate = n / (time.perf_counter() - t0)
-    del it, loader
-    return rate
+    del it, loader  # joins the workers, so their CPU time is counted
+    cpu_ms = (_cpu_seconds() - cpu0) / (n_total + n) * 1e3
+    return rate, cpu_ms
 
 
 def main() -> None:
@@ -159,15 +173,22 @@ def main() -> None:
                 in_memory=in_memory,
                 rgb_dtype=rgb_dtype,
             )
+            probe = range(0, len(ds), max(1, len(ds) // 100))
             t0 = time.perf_counter()
-            for i in range(0, len(ds), max(1, len(ds) // 100)):
+            for i in probe:
                 ds[i]
-            getitem_ms = (time.perf_counter() - t0) / len(range(0, len(ds), max(1, len(ds) // 100)))
+            getitem_ms = (time.perf_counter() - t0) / len(probe)
             where = "memory" if in_memory else "disk"
             print(f"  {where:6s} rgb {rgb_dtype:7s} __getitem__: {getitem_ms * 1e3:6.2f} ms")
             for workers in args.workers:
-                rate = loader_rate(ds, workers, args.batch_size, args.batches)
-                print(f"  {where:6s} rgb {rgb_dtype:7s} workers={workers}: {rate:7.1f} samples/s")
+                rate, cpu_ms = loader_rate(ds, workers, args.batch_size, args.batches)
+                # What an otherwise idle machine would give: CPU cost spread over the cores.
+                cores = min(max(workers, 1), os.cpu_count() or 1)
+                print(
+                    f"  {where:6s} rgb {rgb_dtype:7s} workers={workers}: {rate:7.1f} samples/s, "
+                    f"{cpu_ms:5.1f} CPU ms/sample -> {cores * 1e3 / cpu_ms:6.1f} samples/s "
+                    f"on {cores} idle core(s)"
+                )
             del ds
 
     self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

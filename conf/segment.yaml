@@ -23,11 +23,13 @@ segmentation:
   min_joints: 2
   default_dt: 0.1  # step length when a dataset has no timestamps
 
-# Ground truth from data/phase (simulated datasets). Phases by name (looked up in the
-# dataset's attrs["phase_names"]) or by id.
+# Ground truth from data/phase (simulated datasets): phases by name (the dataset's
+# attrs["phase_names"], else the scripted expert's) or by id. Motion onset = the pouring arm
+# leaves the idle phases (the right arm moves first); pour start / end = the pour phases
+# begin / end (tilting in, waiting until empty).
 ground_truth:
-  idle_phases: [0]
-  pour_phases: [1]
+  idle_phases: [RIGHT_REACH, RIGHT_GRASP, RIGHT_LIFT]
+  pour_phases: [POUR, WAIT]
 
 hydra:
   run:

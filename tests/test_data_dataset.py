@@ -199,6 +199,11 @@ def test_uint8_frames_match_float_frames(store):
         assert b[key].dtype == torch.uint8 and b[key].shape == a[key].shape
         torch.testing.assert_close(b[key].float() / 255.0, a[key], atol=1e-6, rtol=0)
     torch.testing.assert_close(a["robot_state"], b["robot_state"])
+    # Through the dataset's normalizer both give the same float images.
+    norm = u8.get_normalizer()
+    torch.testing.assert_close(
+        norm.normalize({"camera_0": b["camera_0"]})["camera_0"], a["camera_0"], atol=1e-6, rtol=0
+    )
     with pytest.raises(ValueError, match="rgb_dtype"):
         PouringImageDataset(store, SHAPE_META, rgb_dtype="float16")
 

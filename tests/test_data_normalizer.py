@@ -126,3 +126,20 @@ def test_clipping_survives_state_dict_round_trip():
     y = fresh.normalize({"joint_torque": torch.tensor([[10.0], [0.0]])})["joint_torque"]
     torch.testing.assert_close(y, torch.tensor([[1.1], [0.0]]))
     assert fresh.clip_counts == {"joint_torque": 1}
+
+
+def test_uint8_images_map_to_unit_range():
+    field = SingleFieldLinearNormalizer.create_identity()
+    frames = torch.randint(0, 256, (2, 3, 3, 6, 8), dtype=torch.uint8)
+    out = field.normalize(frames)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, frames.float() / 255.0)
+
+
+def test_normalizer_moves_with_its_module():
+    # Module.to()/.double() must reach the fitted buffers (a policy moves to its device).
+    normalizer = LinearNormalizer()
+    normalizer.fit({"x": torch.randn(50, 3)})
+    parent = torch.nn.ModuleDict({"normalizer": normalizer}).double()
+    out = parent["normalizer"].normalize({"x": torch.randn(4, 3, dtype=torch.float64)})
+    assert out["x"].dtype == torch.float64

@@ -64,8 +64,9 @@ class PouringImageDataset(BaseImageDataset):
 
     ``rgb_dtype="uint8"`` returns frames as uint8 (0..255) instead of float32 in [0, 1]:
     a batch of 64 x 3 cameras x 3 steps at 240x320 is 530 MB as float32 but 133 MB as
-    uint8, and moving it from loader workers costs more than decoding it; the consumer
-    then converts on its device (``x.float() / 255``).
+    uint8, and moving it from loader workers costs more than decoding it. The rgb fields
+    of ``get_normalizer()`` map uint8 to [0, 1] on the batch's device, so a policy that
+    normalizes its observations sees the same float images either way.
     """
 
     def __init__(

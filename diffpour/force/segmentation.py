@@ -439,8 +439,10 @@ def event_time_errors(detected: KeyEvents, truth: KeyEvents) -> np.ndarray:
 
 
 def resolve_phase_ids(phases: Sequence, phase_names: Sequence[str] | None) -> list[int]:
-    """Phase ids from names (looked up in ``phase_names``, e.g. a dataset's
-    ``attrs["phase_names"]``) or ids given directly."""
+    """Phase ids from names or ids. Names are looked up in ``phase_names`` (e.g. a dataset's
+    ``attrs["phase_names"]``), else among the simulator expert's phases (``Phase`` enum)."""
+    if phase_names is None and any(isinstance(p, str) for p in phases):
+        phase_names = simulator_phase_names()
     ids = []
     for phase in phases:
         if isinstance(phase, str):
@@ -451,3 +453,13 @@ def resolve_phase_ids(phases: Sequence, phase_names: Sequence[str] | None) -> li
         else:
             ids.append(int(phase))
     return ids
+
+
+def simulator_phase_names() -> list[str]:
+    """Names of the scripted expert's phases, indexed by their id in ``data/phase``."""
+    from diffpour.sim.expert import Phase
+
+    names = [""] * (max(int(p) for p in Phase) + 1)
+    for phase in Phase:
+        names[int(phase)] = phase.name
+    return names

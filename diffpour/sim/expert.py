@@ -44,7 +44,10 @@ class ExpertParams:
 
     speed: float  # Cartesian speed [m/s]
     turn_speed: float  # rotational speed [rad/s]
-    approach_pitch: float  # [rad], gripper tilted down while grasping
+    left_pitch: float  # [rad] gripper tilted down while grasping the source: a flat hand
+    # stays clear of the right hand when the source is tilted
+    right_pitch: float  # [rad] the same for the right hand and the target
+    right_yaw: float  # [rad] heading of the right arm's grasp: from the side, out of the way
     pregrasp_distance: float  # [m] stand-off along the approach axis
     grasp_height: float  # fraction of the container height
     close_time: float  # [s]
@@ -62,7 +65,9 @@ class ExpertParams:
         return cls(
             speed=float(rng.uniform(0.07, 0.12)),
             turn_speed=float(rng.uniform(0.5, 0.8)),
-            approach_pitch=math.radians(rng.uniform(35.0, 45.0)),
+            left_pitch=math.radians(rng.uniform(10.0, 20.0)),
+            right_pitch=math.radians(rng.uniform(30.0, 42.0)),
+            right_yaw=math.radians(rng.uniform(65.0, 85.0)),
             pregrasp_distance=float(rng.uniform(0.07, 0.11)),
             grasp_height=float(rng.uniform(0.45, 0.6)),
             close_time=float(rng.uniform(0.6, 1.0)),
@@ -73,7 +78,7 @@ class ExpertParams:
             ),
             lift_height=float(rng.uniform(0.05, 0.09)),
             lip_offset=float(rng.uniform(0.0, 0.01)),
-            lip_height_start=float(rng.uniform(0.105, 0.125)),
+            lip_height_start=float(rng.uniform(0.115, 0.13)),
             lip_height_pour=float(rng.uniform(0.012, 0.025)),
             pour_angle=math.radians(rng.uniform(115.0, 135.0)),
             pour_time=float(rng.uniform(5.0, 8.0)),
@@ -189,12 +194,19 @@ class ScriptedExpert:
         return self.env._pose(name)
 
     def _grasp_pose(self, arm: str, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(TCP position, rotation, approach axis) for a side grasp of a standing container."""
+        """(TCP position, rotation, approach axis) for a side grasp of a standing container.
+
+        The left hand comes from its base; the right hand grasps the target from its outer
+        side, so that the two hands stay apart while the source is tilted over the target.
+        """
         geom = getattr(self.env.config.scene, name)
         centre, _ = self._container_pose(name)
         base = self.env.data.xpos[self.env.model.body(f"{arm}/link_0").id]
         yaw = math.atan2(centre[1] - base[1], centre[0] - base[0])
-        rot = grasp_rotation(yaw, self.params.approach_pitch)
+        pitch = self.params.left_pitch
+        if arm == "right":
+            yaw, pitch = self.params.right_yaw, self.params.right_pitch
+        rot = grasp_rotation(yaw, pitch)
         pos = centre + np.array([0.0, 0.0, self.params.grasp_height * geom.height])
         return pos, rot, rot[:, 2]
 
@@ -252,12 +264,20 @@ class ScriptedExpert:
         lip_offset = s_rot[:, 2] * src_geom.height + towards * src_geom.outer_radius
         target_axis = tgt_pos[:2] - towards[:2] * p.lip_offset
 
+        # Lowest lip height that keeps the source's near wall above the target's rim.
+        reach = tgt_geom.outer_radius + p.lip_offset + src_geom.wall + 0.005
+
+        def lip_height(angle: float) -> float:
+            if angle >= math.pi / 2:
+                return p.lip_height_pour
+            drop = min(src_geom.height * math.cos(angle), reach / max(math.tan(angle), 1e-6))
+            return max(p.lip_height_pour, min(p.lip_height_start, drop + 0.015))
+
         def pour_pose(angle: float):
-            frac = min(1.0, angle / (0.6 * p.pour_angle))
-            height = p.lip_height_start + frac * (p.lip_height_pour - p.lip_height_start)
-            lip = np.array([target_axis[0], target_axis[1], rim_z + height])
+            lip = np.array([target_axis[0], target_axis[1], rim_z + lip_height(angle)])
             rot = axis_rotation(tilt_axis, angle)
-            return self._tcp_for_container(rel_s, lip - rot @ lip_offset, rot @ s_rot)
+            self.planned_source = (lip - rot @ lip_offset, rot @ s_rot)
+            return self._tcp_for_container(rel_s, *self.planned_source)
 
         yield from self._move("left", *pour_pose(0.0), Phase.APPROACH)
         yield from self._wait(Phase.APPROACH, 0.3)

@@ -145,7 +145,15 @@ class SingleFieldLinearNormalizer(nn.Module):
         return self.scale.to(x.device, dtype), self.offset.to(x.device, dtype)
 
     def normalize(self, x: Any) -> torch.Tensor:
+        """``x * scale + offset`` (then clipped, if fitted with a margin).
+
+        uint8 input is read as camera bytes and mapped to [0, 1] first, on its device, so
+        a loader may ship frames as uint8 (4x less to move) and an identity field still
+        yields the float images in [0, 1] the encoders expect.
+        """
         x = _as_tensor(x)
+        if x.dtype == torch.uint8:
+            x = x.to(torch.float32).mul_(1.0 / 255.0)
         scale, offset = self._params(x)
         y = x * scale + offset
         if self._clipping:
@@ -271,7 +279,7 @@ class LinearNormalizer(nn.Module):
             self[key] = other[key]
 
     # ------------------------------------------------------------------ mapping
-    def _apply(self, x: Any, forward: bool) -> Any:
+    def _apply_fields(self, x: Any, forward: bool) -> Any:
         if isinstance(x, Mapping):
             return {key: self._apply_field(key, value, forward) for key, value in x.items()}
         return self._apply_field(DEFAULT_KEY, x, forward)
@@ -281,10 +289,10 @@ class LinearNormalizer(nn.Module):
         return field.normalize(x) if forward else field.unnormalize(x)
 
     def normalize(self, x: Any) -> Any:
-        return self._apply(x, forward=True)
+        return self._apply_fields(x, forward=True)
 
     def unnormalize(self, x: Any) -> Any:
-        return self._apply(x, forward=False)
+        return self._apply_fields(x, forward=False)
 
     def forward(self, x: Any) -> Any:
         return self.normalize(x)

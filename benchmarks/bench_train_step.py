@@ -1,0 +1,143 @@
+"""Seconds per training step (forward + backward + AdamW step, then the EMA update) and peak
+memory, for the CPU-sized preset and the thesis config, multi_view_torque variant.
+
+    python benchmarks/bench_train_step.py                       # both presets
+    python benchmarks/bench_train_step.py --presets cpu_small --steps 5
+
+Each preset runs in its own process so that peak RSS is its own. A batch is drawn once from a
+synthetic dataset in the kuka_pouring schema (3 cameras at 240x320, resized by the dataset to
+the preset's image size) and reused, so data loading is not part of the figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_STEPS = {"cpu_small": 5, "thesis": 2}
+
+
+def _mem_available_gib() -> float:
+    with open("/proc/meminfo") as f:
+        for line in f:
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) / 2**20
+    return float("nan")
+
+
+def measure(preset: str, steps: int, batch_size: int | None, threads: int | None) -> dict:
+    import torch
+    from hydra import compose, initialize_config_dir
+    from torch.utils.data import DataLoader
+
+    from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+    from diffpour.workspace.config_util import instantiate
+    from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
+        TrainDiffusionUnetHybridWorkspace,
+    )
+
+    if threads:
+        torch.set_num_threads(threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        data = write_synthetic_pouring_dataset(Path(tmp) / "bench.zarr", n_episodes=2,
+                                               episode_length=40, seed=0)
+        overrides = [f"+experiment={preset}", "obs=multi_view_torque",
+                     f"task.dataset_path={data}", "logging.mode=disabled",
+                     "training.device=cpu"]
+        if batch_size:
+            overrides.append(f"dataloader.batch_size={batch_size}")
+        with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+            cfg = compose(config_name="train_diffusion_unet_hybrid", overrides=overrides)
+        workspace = TrainDiffusionUnetHybridWorkspace(cfg, output_dir=Path(tmp) / "run")
+        dataset = instantiate(cfg.task.dataset)
+        normalizer = dataset.get_normalizer()
+        workspace.model.set_normalizer(normalizer)
+        workspace.ema_model.set_normalizer(normalizer)
+        batch_size = cfg.dataloader.batch_size
+        loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, drop_last=True)
+        if len(loader) == 0:  # a small dataset: repeat windows to fill one batch
+            loader = DataLoader(torch.utils.data.ConcatDataset([dataset] * batch_size),
+                                batch_size=batch_size, shuffle=True, drop_last=True)
+        batch = next(iter(loader))
+
+        model, optimizer, ema = workspace.model, workspace.optimizer, workspace.ema
+        model.train()
+        n_params = sum(p.numel() for p in model.parameters())
+        step_times, ema_times = [], []
+        for i in range(steps + 1):  # the first step warms up allocators and kernels
+            start = time.perf_counter()
+            loss = model.compute_loss(batch)
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            mid = time.perf_counter()
+            ema.step(model)
+            end = time.perf_counter()
+            if i > 0:
+                step_times.append(mid - start)
+                ema_times.append(end - mid)
+            print(f"{preset} step {i}: {mid - start:.3f} s (+ EMA {end - mid:.3f} s)",
+                  file=sys.stderr, flush=True)
+    step_times.sort()
+    return {
+        "preset": preset,
+        "batch_size": int(batch_size),
+        "image_shape": list(cfg.task.image_shape),
+        "crop_shape": list(cfg.crop_shape),
+        "down_dims": list(cfg.policy.down_dims),
+        "parameters": n_params,
+        "torch_threads": torch.get_num_threads(),
+        "timed_steps": steps,
+        "step_s_median": step_times[len(step_times) // 2],
+        "step_s_min": step_times[0],
+        "ema_s_median": sorted(ema_times)[len(ema_times) // 2],
+        "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", nargs="+", default=["cpu_small", "thesis"])
+    parser.add_argument("--steps", type=int, default=None, help="timed steps per preset")
+    parser.add_argument("--batch-size", type=int, default=None, help="override the preset's")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+
+    if args.child:
+        preset = args.presets[0]
+        steps = args.steps or DEFAULT_STEPS.get(preset, 3)
+        print(json.dumps(measure(preset, steps, args.batch_size, args.threads)))
+        return
+
+    print(f"MemAvailable before: {_mem_available_gib():.1f} GiB", file=sys.stderr)
+    results = []
+    for preset in args.presets:
+        cmd = [sys.executable, __file__, "--child", "--presets", preset]
+        for flag, value in (("--steps", args.steps), ("--batch-size", args.batch_size),
+                            ("--threads", args.threads)):
+            if value is not None:
+                cmd += [flag, str(value)]
+        out = subprocess.run(cmd, check=True, stdout=subprocess.PIPE, text=True,
+                             env={**os.environ, "WANDB_MODE": "disabled"}).stdout
+        results.append(json.loads(out.strip().splitlines()[-1]))
+
+    print(f"{'preset':<10} {'batch':>5} {'image':>12} {'params':>12} "
+          f"{'s/step':>8} {'EMA s':>7} {'peak RSS GiB':>13}")
+    for r in results:
+        image = "x".join(str(v) for v in r["image_shape"][1:])
+        print(f"{r['preset']:<10} {r['batch_size']:>5} {image:>12} {r['parameters']:>12,} "
+              f"{r['step_s_median']:>8.2f} {r['ema_s_median']:>7.2f} {r['peak_rss_gib']:>13.2f}")
+    print(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -4,9 +4,12 @@ during the pour of simulated demonstrations, next to the wrench-based estimate.
     python benchmarks/bench_force_payload.py [--dataset PATH] [--n-episodes 30]
 
 The thesis's KUKA wrench estimate had a 21.9 % mean error on 110 g increments (Table 5.1).
+"+velocity" first removes a per-joint speed-proportional torque fitted on the episode's steps
+before the grasp.
 """
 
 import argparse
+import itertools
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -33,33 +36,37 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default=str(REPO / "data" / "bench_force_sim.zarr"))
     parser.add_argument("--n-episodes", type=int, default=30)
+    parser.add_argument("--workers", type=int, default=1, help="collection processes")
     parser.add_argument("--window", type=int, default=5)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
-    path, made_by = ensure_demo_dataset(args.dataset, args.n_episodes, source="sim", seed=1000)
+    path, made_by = ensure_demo_dataset(args.dataset, args.n_episodes, source="sim", seed=1000,
+                                        n_workers=args.workers, cameras=False, top_up=True)
     rb = ReplayBuffer.open(path, mode="r")
     conf = OmegaConf.load(REPO / "conf" / "segment.yaml")
     idle, pour = list(conf.ground_truth.idle_phases), list(conf.ground_truth.pour_phases)
     print(f"dataset {path} ({made_by}): {rb.n_episodes} episodes")
     report = {"dataset": str(path), "modes": {}}
-    for mode in ("point", "free_com"):
-        scores = [payload_errors(rb, i, idle, pour, mode=mode, window=args.window)
+    for mode, compensate in itertools.product(("point", "free_com"), (False, True)):
+        scores = [payload_errors(rb, i, idle, pour, mode=mode, window=args.window,
+                                 velocity_compensation=compensate)
                   for i in range(rb.n_episodes)]
         scores = [s for s in scores if s is not None]
-        print(f"\nmode {mode}, window {args.window}: {len(scores)} episodes with ground truth; "
+        name = f"{mode}{'+velocity' if compensate else ''}"
+        print(f"\nmode {name}, window {args.window}: {len(scores)} episodes with ground truth; "
               "mean relative error over the pour (mean over episodes, [min, max])")
-        report["modes"][mode] = {}
+        report["modes"][name] = {}
         for key, label in ROWS:
             values = np.array([getattr(s, key) for s in scores], dtype=float)
             values = values[np.isfinite(values)]
             if not len(values):
                 continue
-            report["modes"][mode][key] = {"mean": float(values.mean()),
+            report["modes"][name][key] = {"mean": float(values.mean()),
                                           "min": float(values.min()),
                                           "max": float(values.max()), "n": int(len(values))}
             print(f"  {label:52s} {100 * values.mean():6.1f} %  "
                   f"[{100 * values.min():.1f}, {100 * values.max():.1f}]")
-        report["modes"][mode]["episodes"] = [asdict(s) for s in scores]
+        report["modes"][name]["episodes"] = [asdict(s) for s in scores]
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
 

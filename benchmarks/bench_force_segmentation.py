@@ -30,9 +30,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default=str(REPO / "data" / "bench_force_sim.zarr"))
     parser.add_argument("--n-episodes", type=int, default=30)
+    parser.add_argument("--workers", type=int, default=1, help="collection processes")
     parser.add_argument("--json", default=None, help="also write the figures to this file")
     args = parser.parse_args()
-    path, made_by = ensure_demo_dataset(args.dataset, args.n_episodes, source="sim", seed=1000)
+    path, made_by = ensure_demo_dataset(args.dataset, args.n_episodes, source="sim", seed=1000,
+                                        n_workers=args.workers, cameras=False, top_up=True)
     rb = ReplayBuffer.open(path, mode="r")
     conf = OmegaConf.load(REPO / "conf" / "segment.yaml")
     cfg = SegmentationConfig.from_mapping(OmegaConf.to_container(conf.segmentation))

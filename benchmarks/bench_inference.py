@@ -7,9 +7,9 @@ per denoising step (with and without the cached global-condition projection) and
 process' peak resident memory. Each variant runs in its own process so the memory figures
 do not mix.
 
-``--bf16`` adds a separately reported run with the UNet weights in bfloat16 and the image
-encoders under bfloat16 autocast (channels-last), with the largest deviation of its actions
-from the float32 ones for the same seed. ``--channels-last`` stores the float32 image
+``--bf16`` adds a separately reported DDIM run with the UNet weights in bfloat16 and the
+image encoders under bfloat16 autocast (channels-last), with the largest deviation of its
+actions from the float32 ones for the same seed. ``--channels-last`` stores the float32 image
 encoders channels-last.
 
     python benchmarks/bench_inference.py --quick            # ~10 runs each
@@ -28,6 +28,7 @@ import sys
 import time
 
 import torch
+import tqdm
 from diffusers import DDIMScheduler, DDPMScheduler
 
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
@@ -95,12 +96,13 @@ def observation(variant: str) -> dict[str, torch.Tensor]:
 def summarize(seconds: list[float]) -> dict[str, float]:
     ms = sorted(s * 1000 for s in seconds)
     p90 = ms[min(len(ms) - 1, int(round(0.9 * (len(ms) - 1))))]
-    return {"median_ms": statistics.median(ms), "p90_ms": p90, "n": len(ms)}
+    # The minimum is the figure least disturbed by other work on a shared machine.
+    return {"median_ms": statistics.median(ms), "p90_ms": p90, "min_ms": ms[0], "n": len(ms)}
 
 
-def time_predict(policy, obs, steps, repeats, warmup, autocast=False) -> dict:
+def time_predict(policy, obs, steps, repeats, warmup, autocast=False, label="") -> dict:
     runs = {"total_s": [], "encoder_s": [], "denoise_s": []}
-    for i in range(warmup + repeats):
+    for i in tqdm.trange(warmup + repeats, desc=label, file=sys.stderr, leave=False):
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
             policy.predict_action(
                 obs, generator=torch.Generator().manual_seed(i), num_inference_steps=steps
@@ -148,18 +150,20 @@ def worker(variant: str, args) -> dict:
     out["unet_step_fp32"] = time_unet_step(policy, args.unet_repeats, 3)
     for name, (cls, steps) in SCHEDULERS.items():
         policy.noise_scheduler = cls.from_config(policy.noise_scheduler.config)
-        out["fp32"][name] = time_predict(policy, obs, steps, args.repeats, args.warmup)
+        out["fp32"][name] = time_predict(
+            policy, obs, steps, args.repeats, args.warmup, label=f"{variant} fp32 {name}"
+        )
 
     if args.bf16:
         fast = copy.deepcopy(policy)
         fast.model.to(torch.bfloat16)
         fast.obs_encoder.rgb_models.to(memory_format=torch.channels_last)
         out["unet_step_bf16"] = time_unet_step(fast, args.unet_repeats, 3)
-        for name, (cls, steps) in SCHEDULERS.items():
-            fast.noise_scheduler = cls.from_config(policy.noise_scheduler.config)
-            out["bf16"][name] = time_predict(
-                fast, obs, steps, args.repeats, args.warmup, autocast=True
-            )
+        # DDIM only: the bf16 path is a latency option; DDPM-100 would only scale it by 10.
+        fast.noise_scheduler = DDIMScheduler.from_config(policy.noise_scheduler.config)
+        out["bf16"]["ddim10"] = time_predict(
+            fast, obs, 10, args.repeats, args.warmup, autocast=True, label=f"{variant} bf16 ddim10"
+        )
         # Accuracy of the fast path: same seed, DDIM (deterministic given the initial noise).
         policy.noise_scheduler = DDIMScheduler.from_config(policy.noise_scheduler.config)
         fast.noise_scheduler = DDIMScheduler.from_config(policy.noise_scheduler.config)
@@ -196,15 +200,18 @@ def report(results: list[dict]) -> None:
                     f"  {precision:5s} {name:8s} {fmt(r['total'])} {fmt(r['encoder'])} "
                     f"{fmt(r['denoise'])}"
                 )
-        plain = res["unet_step_fp32"]["plain"]["median_ms"]
+        cached = res["unet_step_fp32"]["cached_cond"]
+        plain = res["unet_step_fp32"]["plain"]
         print(
-            f"  UNet step fp32: {step:.1f} ms with cached condition ({plain:.1f} ms plain); "
-            f"ratio to {BANDWIDTH_BOUND_MS:.0f} ms: {step / BANDWIDTH_BOUND_MS:.2f}"
+            f"  UNet step fp32: median {step:.1f} ms (min {cached['min_ms']:.1f}) with cached "
+            f"condition, median {plain['median_ms']:.1f} ms (min {plain['min_ms']:.1f}) plain; "
+            f"median / {BANDWIDTH_BOUND_MS:.0f} ms = {step / BANDWIDTH_BOUND_MS:.2f}"
         )
         if "unet_step_bf16" in res:
-            bf = res["unet_step_bf16"]["cached_cond"]["median_ms"]
+            bf = res["unet_step_bf16"]["cached_cond"]
             print(
-                f"  UNet step bf16 weights: {bf:.1f} ms; bf16 max |action diff| "
+                f"  UNet step bf16 weights: median {bf['median_ms']:.1f} ms "
+                f"(min {bf['min_ms']:.1f}); bf16 max |action diff| "
                 f"{res['bf16_max_abs_action_diff']:.2e} (action scale "
                 f"{res['action_scale']:.2f})"
             )
@@ -237,10 +244,11 @@ def main() -> None:
         print(f"running {variant} ...", flush=True)
         proc = subprocess.run(
             [sys.executable, __file__, "--worker", variant, *passthrough],
-            check=True,
-            capture_output=True,
+            stdout=subprocess.PIPE,  # the result; progress goes to stderr
             text=True,
         )
+        if proc.returncode != 0:
+            sys.exit(f"{variant} failed (exit code {proc.returncode})")
         results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     report(results)
     if args.json:

@@ -33,11 +33,15 @@ def _mem_available_gib() -> float:
     return float("nan")
 
 
-def measure(preset: str, steps: int, batch_size: int | None, threads: int | None) -> dict:
+def measure(
+    preset: str, steps: int, batch_size: int | None, threads: int | None, extra: list[str],
+    device_name: str = "cpu",
+) -> dict:
     import torch
     from hydra import compose, initialize_config_dir
     from torch.utils.data import DataLoader
 
+    from diffpour.common.pytorch_util import to_device
     from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
     from diffpour.workspace.config_util import instantiate
     from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
@@ -54,6 +58,7 @@ def measure(preset: str, steps: int, batch_size: int | None, threads: int | None
                      "training.device=cpu"]
         if batch_size:
             overrides.append(f"dataloader.batch_size={batch_size}")
+        overrides += extra
         with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
             cfg = compose(config_name="train_diffusion_unet_hybrid", overrides=overrides)
         workspace = TrainDiffusionUnetHybridWorkspace(cfg, output_dir=Path(tmp) / "run")
@@ -66,20 +71,31 @@ def measure(preset: str, steps: int, batch_size: int | None, threads: int | None
         if len(loader) == 0:  # a small dataset: repeat windows to fill one batch
             loader = DataLoader(torch.utils.data.ConcatDataset([dataset] * batch_size),
                                 batch_size=batch_size, shuffle=True, drop_last=True)
-        batch = next(iter(loader))
+        device = torch.device(device_name)
+        batch = to_device(next(iter(loader)), device)
 
         model, optimizer, ema = workspace.model, workspace.optimizer, workspace.ema
+        model.to(device)
+        workspace.ema_model.to(device)
+
+        def sync():
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+
         model.train()
         n_params = sum(p.numel() for p in model.parameters())
         step_times, ema_times = [], []
         for i in range(steps + 1):  # the first step warms up allocators and kernels
+            sync()
             start = time.perf_counter()
             loss = model.compute_loss(batch)
             loss.backward()
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
+            sync()
             mid = time.perf_counter()
             ema.step(model)
+            sync()
             end = time.perf_counter()
             if i > 0:
                 step_times.append(mid - start)
@@ -88,7 +104,7 @@ def measure(preset: str, steps: int, batch_size: int | None, threads: int | None
                   file=sys.stderr, flush=True)
     step_times.sort()
     return {
-        "preset": preset,
+        "preset": " ".join([preset, *extra]),
         "batch_size": int(batch_size),
         "image_shape": list(cfg.task.image_shape),
         "crop_shape": list(cfg.crop_shape),
@@ -99,7 +115,10 @@ def measure(preset: str, steps: int, batch_size: int | None, threads: int | None
         "step_s_median": step_times[len(step_times) // 2],
         "step_s_min": step_times[0],
         "ema_s_median": sorted(ema_times)[len(ema_times) // 2],
+        "device": str(device),
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+        "peak_gpu_gib": (torch.cuda.max_memory_allocated(device) / 2**30
+                         if device.type == "cuda" else None),
     }
 
 
@@ -109,32 +128,38 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="timed steps per preset")
     parser.add_argument("--batch-size", type=int, default=None, help="override the preset's")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
+    parser.add_argument("--override", action="append", default=[],
+                        help="extra config override, e.g. rgb_model=resnet18 (repeatable)")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
 
     if args.child:
         preset = args.presets[0]
         steps = args.steps or DEFAULT_STEPS.get(preset, 3)
-        print(json.dumps(measure(preset, steps, args.batch_size, args.threads)))
+        result = measure(preset, steps, args.batch_size, args.threads, args.override, args.device)
+        print(json.dumps(result))
         return
 
     print(f"MemAvailable before: {_mem_available_gib():.1f} GiB", file=sys.stderr)
     results = []
     for preset in args.presets:
-        cmd = [sys.executable, __file__, "--child", "--presets", preset]
+        cmd = [sys.executable, __file__, "--child", "--presets", preset, "--device", args.device]
         for flag, value in (("--steps", args.steps), ("--batch-size", args.batch_size),
                             ("--threads", args.threads)):
             if value is not None:
                 cmd += [flag, str(value)]
+        for override in args.override:
+            cmd += ["--override", override]
         out = subprocess.run(cmd, check=True, stdout=subprocess.PIPE, text=True,
                              env={**os.environ, "WANDB_MODE": "disabled"}).stdout
         results.append(json.loads(out.strip().splitlines()[-1]))
 
-    print(f"{'preset':<10} {'batch':>5} {'image':>12} {'params':>12} "
+    print(f"{'preset':<24} {'batch':>5} {'image':>12} {'params':>12} "
           f"{'s/step':>8} {'EMA s':>7} {'peak RSS GiB':>13}")
     for r in results:
         image = "x".join(str(v) for v in r["image_shape"][1:])
-        print(f"{r['preset']:<10} {r['batch_size']:>5} {image:>12} {r['parameters']:>12,} "
+        print(f"{r['preset']:<24} {r['batch_size']:>5} {image:>12} {r['parameters']:>12,} "
               f"{r['step_s_median']:>8.2f} {r['ema_s_median']:>7.2f} {r['peak_rss_gib']:>13.2f}")
     print(json.dumps(results, indent=2))
 

@@ -7,18 +7,23 @@ method: joint  # joint (one joint's torque) | multi_joint (synchronized extrema)
 episodes: null  # list of episode indices; null: all
 plot: true
 
+# Detector settings. The library's defaults are the thesis's method (the three most prominent
+# extrema of joint 7); these are tuned on simulated demonstrations, where motion onset is the
+# first (small) departure from rest and events are timed half-way up their flank.
 segmentation:
   arm: left  # the pouring arm
   joint: 7  # 1-based joint read by the single-joint detector
   joints: [1, 2, 3, 4, 5, 6, 7]  # joints of the multi-joint detector
   smoothing: savgol  # savgol | gaussian | none
-  smoothing_window_s: 0.7
+  smoothing_window_s: 1.0
   signal: torque  # torque (its extrema) | rate (peaks of |d torque / dt|)
   polarity: both  # both | max | min
-  prominence: 0.1  # fraction of the smoothed signal's 1..99 % range
+  prominence: 0.05  # fraction of the smoothed signal's 1..99 % range
   min_prominence: 0.05  # absolute floor [Nm]
   min_distance_s: 1.0
   n_events: 3
+  selection: first_then_prominence  # | prominence (the n most prominent)
+  timing: rise  # rise (half-way up the flank) | peak
   sync_tolerance_s: 0.5
   min_joints: 2
   default_dt: 0.1  # step length when a dataset has no timestamps

@@ -92,6 +92,7 @@ training:
   device: auto            # cuda when available, else cpu
   seed: 42
   deterministic: false    # torch.use_deterministic_algorithms (bitwise-reproducible resume)
+  num_threads: null       # torch CPU threads (null: torch's default, one per core)
   resume: true            # continue from checkpoints/latest.ckpt of the run directory
   lr_scheduler: cosine
   lr_warmup_steps: 500

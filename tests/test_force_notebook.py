@@ -1,15 +1,42 @@
-"""The torque-segmentation notebook runs headless and draws its figures."""
+"""The torque-segmentation notebook runs headless and draws its figures; the force analysis
+scores on a real simulated demonstration (the same small dataset)."""
 
 import json
 import sys
 from pathlib import Path
 
 import nbformat
+import numpy as np
 import pytest
 from nbclient import NotebookClient
+from omegaconf import OmegaConf
 
-NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "torque_segmentation.ipynb"
+from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.force.demo_data import ensure_demo_dataset
+from diffpour.force.evaluation import payload_errors, segmentation_errors
+from diffpour.force.ground_truth import (
+    container_mass,
+    grain_mass,
+    grasp_index,
+    simulated_fill,
+    true_held_mass,
+)
+from diffpour.force.segmentation import SegmentationConfig
+
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOK = REPO / "notebooks" / "torque_segmentation.ipynb"
 KERNEL = "diffpour-force-test"
+CONF = OmegaConf.load(REPO / "conf" / "segment.yaml")
+IDLE = list(CONF.ground_truth.idle_phases)
+POUR = list(CONF.ground_truth.pour_phases)
+
+
+@pytest.fixture(scope="module")
+def demo_dataset(tmp_path_factory):
+    """One scripted demonstration from the simulator (the notebook's default source)."""
+    path = tmp_path_factory.mktemp("force") / "demo.zarr"
+    path, made_by = ensure_demo_dataset(path, n_episodes=1, source="auto", cameras=False)
+    return path, made_by
 
 
 @pytest.fixture
@@ -34,8 +61,9 @@ def test_notebook_is_stored_without_outputs():
     assert all(c.outputs == [] and c.execution_count is None for c in code)
 
 
-def test_notebook_runs_and_draws_its_figures(tmp_path, monkeypatch, kernel_of_this_python):
-    dataset = tmp_path / "notebook_data.zarr"
+def test_notebook_runs_and_draws_its_figures(demo_dataset, tmp_path, monkeypatch,
+                                             kernel_of_this_python):
+    dataset, made_by = demo_dataset
     monkeypatch.setenv("DIFFPOUR_NOTEBOOK_DATASET", str(dataset))
     monkeypatch.setenv("DIFFPOUR_NOTEBOOK_N_EPISODES", "1")
     nb = nbformat.read(NOTEBOOK, as_version=4)
@@ -48,7 +76,45 @@ def test_notebook_runs_and_draws_its_figures(tmp_path, monkeypatch, kernel_of_th
     # Fig 5.1, Fig 5.2, rho, raw vs residual, held mass
     assert len(images) >= 5
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
-    assert f"dataset {dataset}" in text  # the missing dataset was created
+    assert f"dataset {dataset} (existing)" in text
     assert "mean relative error 21.9 %" in text  # Table 5.1
     assert "pour_start" in text and "grasp at step" in text
-    assert dataset.exists()
+    if made_by == "sim":  # ground truth: errors against the true events and masses
+        assert "errors joint 7 [s]" in text and text.count("| Step |") == 2
+
+
+def simulated(demo_dataset):
+    path, made_by = demo_dataset
+    if made_by != "sim":
+        pytest.fail("the simulator's collection is not available")
+    return ReplayBuffer.open(path, mode="r")
+
+
+def test_true_held_mass_of_a_simulated_demonstration(demo_dataset):
+    rb = simulated(demo_dataset)
+    episode = rb.get_episode(0)
+    seed = rb.attrs["sim_collection"]["episode_seeds"][0]
+    fill, count = simulated_fill(seed)
+    start = episode["grains_source"][0] + episode["grains_target"][0] + \
+        episode["grains_spilled"][0] + episode["grains_flight"][0]
+    assert count == start and 0.1 <= fill <= 0.3
+    assert grain_mass(episode, rb.attrs, 0) == pytest.approx(fill / count)
+    held = true_held_mass(episode, rb.attrs, 0)
+    grasp = grasp_index(episode, "left")
+    assert 0 < grasp < len(held)
+    assert np.all(held[:grasp] == 0)
+    assert held[grasp] == pytest.approx(container_mass(rb.attrs) + fill)
+    assert held[np.flatnonzero(held)[-1]] < held[grasp]  # the pour emptied it
+
+
+def test_segmentation_and_payload_scores_on_a_simulated_demonstration(demo_dataset):
+    rb = simulated(demo_dataset)
+    cfg = SegmentationConfig.from_mapping(OmegaConf.to_container(CONF.segmentation))
+    errors = segmentation_errors(rb, cfg, "joint", IDLE, POUR)
+    assert errors.shape == (1, 3) and np.all(np.isfinite(errors))
+    assert np.all(errors < 5.0)  # seconds, in an episode of ~40 s
+    score = payload_errors(rb, 0, IDLE, POUR, mode="point", velocity_compensation=True)
+    assert score is not None and score.n_steps > 10
+    assert score.held_mass_error < 0.5
+    # through the Jacobian the joint torques see the load better than the wrench |F| / g
+    assert score.held_mass_error < score.wrench_held_mass_error

@@ -14,6 +14,7 @@ from diffpour.force.segment import run_segmentation
 from diffpour.force.segmentation import (
     EVENT_NAMES,
     SegmentationConfig,
+    config_dict,
     detect_key_events,
     detect_key_events_multi_joint,
     event_time_errors,
@@ -75,6 +76,23 @@ def test_single_joint_detector_finds_the_three_events():
                                                           "pouring", "after_pour"]
 
 
+def test_selection_and_timing_options():
+    t = np.arange(0, 25, DT)
+    x = (bump(t, 3.0, 0.4, 0.3) + bump(t, 10.0, 0.4, 1.5) + bump(t, 14.0, 0.4, 0.8)
+         + bump(t, 18.0, 0.4, 1.2))
+    thesis = detect_key_events(x, t, SegmentationConfig(smoothing="none", polarity="max"))
+    np.testing.assert_allclose(thesis.times, [10.0, 14.0, 18.0], atol=1e-9)
+    onset_first = SegmentationConfig(smoothing="none", polarity="max",
+                                     selection="first_then_prominence")
+    np.testing.assert_allclose(detect_key_events(x, t, onset_first).times, [3.0, 10.0, 18.0],
+                               atol=1e-9)
+    # rise timing: where the flank crosses half the prominence (sigma * sqrt(2 ln 2) early)
+    rise = SegmentationConfig(smoothing="none", polarity="max", selection="first_then_prominence",
+                              timing="rise")
+    expected = np.array([3.0, 10.0, 18.0]) - 0.4 * np.sqrt(2 * np.log(2))
+    np.testing.assert_allclose(detect_key_events(x, t, rise).times, expected, atol=DT)
+
+
 def test_multi_joint_detector_uses_synchronized_extrema():
     rng = np.random.default_rng(1)
     episode, true_times = pouring_episode(rng)
@@ -130,10 +148,10 @@ def test_config_is_validated():
         SegmentationConfig.from_mapping({"prominance": 0.2})
     with pytest.raises(ValueError, match=r"'joint_torque' must be \(T, 14\)"):
         segment_episode({"joint_torque": np.zeros((10, 7))})
-    # the repository's config holds exactly the detector's keys
+    # the repository's config holds only the detector's keys, every one of them
     cfg = OmegaConf.load(REPO / "conf" / "segment.yaml")
-    assert SegmentationConfig.from_mapping(OmegaConf.to_container(cfg.segmentation)) == \
-        SegmentationConfig()
+    assert set(cfg.segmentation) == set(config_dict(SegmentationConfig()))
+    SegmentationConfig.from_mapping(OmegaConf.to_container(cfg.segmentation))
 
 
 def write_dataset(path, n_episodes=3, seed=0):
@@ -155,6 +173,7 @@ def test_cli_writes_events_and_plots(tmp_path):
     cfg = OmegaConf.load(REPO / "conf" / "segment.yaml")
     cfg.dataset = str(dataset)
     cfg.ground_truth = {"idle_phases": ["idle"], "pour_phases": ["pour"]}
+    cfg.segmentation.timing = "peak"  # the test episodes' events sit at their extrema
     summary = run_segmentation(cfg, tmp_path / "out")
     assert len(summary["episodes"]) == 3
     for i, true_times in enumerate(truths):
@@ -176,7 +195,7 @@ def test_cli_entry_point_runs_through_hydra(tmp_path):
     out = tmp_path / "hydra_out"
     result = subprocess.run(
         [sys.executable, "-m", "diffpour.force.segment", f"dataset={dataset}",
-         f"output_dir={out}", "method=multi_joint", "episodes=[0]",
+         f"output_dir={out}", "method=multi_joint", "episodes=[0]", "segmentation.timing=peak",
          "ground_truth.idle_phases=[idle]", "ground_truth.pour_phases=[pour]"],
         cwd=tmp_path, capture_output=True, text=True, timeout=120,
     )

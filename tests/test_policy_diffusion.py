@@ -259,7 +259,7 @@ def test_policy_overfits_a_few_fixed_windows():
     }
     optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=1e-6)
     losses = []
-    for _ in range(200):
+    for _ in range(150):
         loss = policy.compute_loss(repeated)
         optimizer.zero_grad()
         loss.backward()

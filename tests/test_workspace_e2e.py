@@ -1,6 +1,7 @@
 """End to end through the real entry points: the ablation sweep, resume, eval, bad input."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -27,9 +28,10 @@ VARIANTS = {
 
 
 def _run(script, *args, timeout=240):
+    # One thread per process: tiny models, and a shared machine punishes oversubscription.
     proc = subprocess.run(
         [sys.executable, script, *args], cwd=REPO, capture_output=True, text=True,
-        timeout=timeout,
+        timeout=timeout, env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
     return proc.returncode, proc.stdout + proc.stderr
 
@@ -149,7 +151,15 @@ def test_eval_refuses_overrides_the_checkpoint_does_not_fit(sweep, tmp_path):
     assert not (tmp_path / EVAL_LOG).exists()
 
 
-def test_dataset_that_does_not_fit_the_variant_stops_before_training(tmp_path):
+@pytest.fixture
+def keep_torch_threads():
+    threads = torch.get_num_threads()  # the tiny preset sets 1 thread for this process
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_dataset_that_does_not_fit_the_variant_stops_before_training(tmp_path,
+                                                                      keep_torch_threads):
     single_camera = write_synthetic_pouring_dataset(
         tmp_path / "one_camera.zarr", n_episodes=2, episode_length=12, image_shape=(48, 64),
         cameras=("camera_0",),

@@ -31,8 +31,10 @@ def dataset_path(tmp_path_factory):
 
 @pytest.fixture
 def deterministic():
+    threads = torch.get_num_threads()  # the tiny preset sets 1 thread for this process
     yield
     torch.use_deterministic_algorithms(False)
+    torch.set_num_threads(threads)
 
 
 def _config(dataset_path, *overrides):
@@ -97,7 +99,8 @@ def test_sigkill_during_a_checkpoint_write_resumes_from_the_last_complete_one(
 ):
     run_dir = tmp_path / "run"
     marker = tmp_path / "paused_in_save"
-    env = {**os.environ, PAUSE_ENV: f"{marker}:2"}  # pause in the second save (epoch 2)
+    # Pause inside the second save (epoch 2); one thread, as the tiny model needs no more.
+    env = {**os.environ, PAUSE_ENV: f"{marker}:2", "OMP_NUM_THREADS": "1"}
     proc = _start_training(dataset_path, run_dir, env)
     try:
         deadline = time.monotonic() + 240

@@ -1,6 +1,10 @@
 # @package _global_
-# CPU-sized preset (minutes on a laptop-class CPU): images resized to 96x128,
-# a small UNet, the thesis's temporal setup and diffusion schedule.
+# CPU-sized preset: images resized to 96x128 (86x115 crops), a small CNN per camera instead
+# of ResNet-18 (rgb_model=resnet18 restores it, at several times the cost), a small UNet;
+# the thesis's temporal setup, diffusion schedule and optimizer.
+defaults:
+  - override /rgb_model: small_cnn
+
 exp_name: cpu_small
 
 task:

@@ -31,6 +31,7 @@ val_dataloader:
   num_workers: 0
 
 training:
+  num_threads: 1          # a tiny model gains nothing from more; a busy machine loses a lot
   num_epochs: 2
   lr_warmup_steps: 2
   max_train_steps: 3

@@ -1,0 +1,12 @@
+"""Force analysis of pouring demonstrations (thesis sections 4.3, 5.1, 5.2).
+
+- ``segmentation``: motion onset, pour start and pour end from joint torques; ``segment`` is
+  its command line (``python -m diffpour.force.segment dataset=...``).
+- ``wrench``: mass change from the estimated end-effector wrench (Table 5.1) and the pouring
+  ratio rho (equation 4.1).
+- ``gravity``: gravity torque / inverse dynamics of the iiwa 7 (MuJoCo) and the residual torque
+  ``residual_torque(robot_state, joint_torque)``.
+- ``payload``: held mass from the residual torque through the arm Jacobian.
+- ``ground_truth``, ``evaluation``: scores against a simulated dataset's ground truth;
+  ``plots``: the figures; ``demo_data``: the notebook's dataset.
+"""

@@ -15,10 +15,16 @@ from diffpour.common.replay_buffer import ReplayBuffer
 SOURCES = ("auto", "sim", "synthetic")
 
 
-def _collect_with_simulator(path: Path, n_episodes: int, seed: int) -> None:
+def collect_with_simulator(path: Path, n_episodes: int, seed: int = 0, n_workers: int = 1,
+                           cameras: bool = True) -> dict:
+    """Scripted demonstrations at ``path`` (tops up an interrupted or smaller collection).
+    Images are rendered tiny (24 x 32), or not at all with ``cameras=False``: the force
+    analysis does not need them."""
     collect = importlib.import_module("diffpour.sim.collect")
-    collect.collect_demonstrations(output=str(path), n_episodes=n_episodes, seed=seed,
-                                   image_size=(24, 32), n_workers=1)
+    env_kwargs = {} if cameras else {"cameras": ()}
+    return collect.collect_demonstrations(output=str(path), n_episodes=n_episodes,
+                                          seed_offset=seed, n_workers=n_workers,
+                                          render_size=(24, 32), env_kwargs=env_kwargs)
 
 
 def _write_synthetic(path: Path, n_episodes: int, seed: int) -> None:
@@ -29,24 +35,33 @@ def _write_synthetic(path: Path, n_episodes: int, seed: int) -> None:
 
 
 def ensure_demo_dataset(path: str | Path, n_episodes: int = 2, source: str = "auto",
-                        seed: int = 0) -> tuple[Path, str]:
-    """Return ``(path, how)``: the existing dataset at ``path`` ("existing"), or a new one
-    made by the simulator ("sim") or the synthetic generator ("synthetic")."""
+                        seed: int = 0, n_workers: int = 1, cameras: bool = True,
+                        top_up: bool = False) -> tuple[Path, str]:
+    """Return ``(path, how)``: the existing dataset at ``path`` ("existing"), or one made by
+    the simulator ("sim") or the synthetic generator ("synthetic"). With ``top_up`` a
+    simulated collection with fewer than ``n_episodes`` episodes is completed."""
     if source not in SOURCES:
         raise ValueError(f"dataset source must be one of {SOURCES}, found {source!r}")
     path = Path(path)
     if path.exists():
         rb = ReplayBuffer.open(path, mode="r")
+        simulated = "phase" in rb
+        if top_up and simulated and rb.n_episodes < n_episodes and source != "synthetic":
+            collect_with_simulator(path, n_episodes, seed, n_workers, cameras)
+            return path, "sim"
         if rb.n_episodes == 0:
             raise ValueError(f"dataset {path} exists but holds no episodes")
         return path, "existing"
     path.parent.mkdir(parents=True, exist_ok=True)
     if source in ("auto", "sim"):
         try:
-            _collect_with_simulator(path, n_episodes, seed)
-            return path, "sim"
-        except (ImportError, AttributeError) as err:
+            collect = importlib.import_module("diffpour.sim.collect")
+        except ImportError as err:
             if source == "sim":
                 raise RuntimeError(f"the simulator's collection is not available: {err}") from err
+        else:
+            del collect
+            collect_with_simulator(path, n_episodes, seed, n_workers, cameras)
+            return path, "sim"
     _write_synthetic(path, n_episodes, seed)
     return path, "synthetic"

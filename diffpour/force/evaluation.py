@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffpour.force.ground_truth import container_mass, true_held_mass
+from diffpour.force.ground_truth import container_mass, grasp_index, true_held_mass
 from diffpour.force.payload import estimate_held_mass
 from diffpour.force.segmentation import (
     SegmentationConfig,
@@ -66,9 +66,13 @@ class PayloadScore:
 def payload_errors(replay_buffer, episode_index: int, idle_phases: Sequence,
                    pour_phases: Sequence, arm: str = "left", mode: str = "free_com",
                    window: int = 5, increment_kg: float = 0.02,
-                   min_fill_share: float = 0.1) -> PayloadScore | None:
+                   min_fill_share: float = 0.1,
+                   velocity_compensation: bool = False) -> PayloadScore | None:
     """Payload estimate from joint torques vs the true held mass during the pour (between the
-    ground-truth pour start and pour end); None if the episode has no usable ground truth."""
+    ground-truth pour start and pour end); None if the episode has no usable ground truth.
+
+    ``velocity_compensation`` first removes a per-joint speed-proportional torque fitted on the
+    episode's own steps before the grasp (no payload then)."""
     episode = replay_buffer.get_episode(episode_index)
     truth = truth_events_of(replay_buffer, episode, idle_phases, pour_phases)
     held = true_held_mass(episode, replay_buffer.attrs, episode_index, arm)
@@ -79,8 +83,7 @@ def payload_errors(replay_buffer, episode_index: int, idle_phases: Sequence,
     pour = pour[held[pour] > 0]
     if len(pour) < 2:
         return None
-    estimate = estimate_held_mass(episode["robot_state"], episode["joint_torque"], arm,
-                                  mode=mode, window=window).mass
+    estimate = _held_mass_estimate(episode, arm, mode, window, velocity_compensation)
     empty = container_mass(replay_buffer.attrs)
     fill = float(held[pour[0]] - empty)
     grains = held - empty
@@ -105,6 +108,16 @@ def payload_errors(replay_buffer, episode_index: int, idle_phases: Sequence,
     else:
         score["wrench_held_mass_error"] = score["wrench_increment_error"] = np.nan
     return PayloadScore(n_steps=len(valid), **score)
+
+
+def _held_mass_estimate(episode: dict, arm: str, mode: str, window: int,
+                        velocity_compensation: bool) -> np.ndarray:
+    unloaded = None
+    if velocity_compensation:
+        unloaded = np.arange(len(episode["robot_state"])) < grasp_index(episode, arm)
+    return estimate_held_mass(episode["robot_state"], episode["joint_torque"], arm,
+                              timestamps=episode["timestamp"], unloaded=unloaded, mode=mode,
+                              window=window).mass
 
 
 def _mean_rel(estimate: np.ndarray, truth: np.ndarray) -> float:

@@ -8,6 +8,7 @@ episode; the mass in the source container is the source count times the grain ma
 from __future__ import annotations
 
 from collections.abc import Mapping
+from functools import lru_cache
 
 import numpy as np
 
@@ -31,15 +32,36 @@ def grasp_index(episode: Mapping[str, np.ndarray], arm: str = "left",
     return int(closed[0]) if len(closed) else 0
 
 
+def loaded_reference_index(episode: Mapping[str, np.ndarray], arm: str = "left",
+                           delay_s: float = 2.0) -> int:
+    """A step soon after the grasp at which the container hangs on the arm (lifted, nearly
+    still), to measure the initial load: the first step of the simulator expert's APPROACH
+    when the episode has phases, else ``delay_s`` after the gripper closed."""
+    grasp = grasp_index(episode, arm)
+    if "phase" in episode:
+        from diffpour.force.segmentation import simulator_phase_names
+
+        approach = simulator_phase_names().index("APPROACH")
+        hits = np.flatnonzero(np.asarray(episode["phase"]) == approach)
+        if len(hits):
+            return int(hits[0])
+    t = np.asarray(episode["timestamp"], dtype=np.float64)
+    later = np.flatnonzero(t >= t[grasp] + delay_s)
+    return int(later[0]) if len(later) else len(t) - 1
+
+
 def grain_mass(episode: Mapping[str, np.ndarray], attrs: Mapping, episode_index: int):
-    """Mass of one grain [kg] of this episode, or None when the dataset does not say.
+    """Mass of one grain [kg] of this episode, or None when it cannot be known.
 
     Looks for ``data/grain_mass`` (per step), then ``attrs["grain_mass"]`` / ``attrs
-    ["fill_mass"]`` (one value, or one per episode); a fill mass is shared by all grains
-    counted at the first step.
+    ["fill_mass"]`` (one value, or one per episode; a fill mass is shared by the grains counted
+    at the first step). A simulated collection that records neither is replayed: the
+    simulator's reset with the episode's seed (``attrs["sim_collection"]``) draws the same
+    fill, which is checked against the episode's grain count.
     """
     if "grain_mass" in episode:
         return float(np.asarray(episode["grain_mass"]).reshape(-1)[0])
+    n_grains = _grain_count(episode)
     for key in ("grain_mass", "fill_mass"):
         if key not in attrs:
             continue
@@ -47,11 +69,35 @@ def grain_mass(episode: Mapping[str, np.ndarray], attrs: Mapping, episode_index:
         value = value[episode_index] if isinstance(value, list | tuple) else value
         if key == "grain_mass":
             return float(value)
-        counts = [k for k in ("grains_source", "grains_target", "grains_spilled")
-                  if k in episode]
-        n_grains = sum(int(np.asarray(episode[k])[0]) for k in counts)
         return float(value) / n_grains if n_grains else None
+    seeds = (attrs.get("sim_collection") or {}).get("episode_seeds") or []
+    if episode_index < len(seeds) and n_grains:
+        fill, count = simulated_fill(int(seeds[episode_index]))
+        if count == n_grains:
+            return fill / count
     return None
+
+
+def _grain_count(episode: Mapping[str, np.ndarray]) -> int:
+    keys = [k for k in ("grains_source", "grains_target", "grains_spilled", "grains_flight")
+            if k in episode]
+    return sum(int(np.asarray(episode[k])[0]) for k in keys)
+
+
+@lru_cache(maxsize=256)
+def simulated_fill(seed: int) -> tuple[float, int]:
+    """(fill mass [kg], grain count) the simulator draws for ``seed`` (default env config)."""
+    env = _fill_probe_env()
+    env.reset(seed=seed)
+    info = env.info()
+    return float(info["fill_mass"]), int(info["grains"]["total"])
+
+
+@lru_cache(maxsize=1)
+def _fill_probe_env():
+    from diffpour.sim.pouring_env import PouringEnv
+
+    return PouringEnv(cameras=(), image_size=(16, 16))
 
 
 def true_held_mass(episode: Mapping[str, np.ndarray], attrs: Mapping, episode_index: int = 0,

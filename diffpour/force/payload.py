@@ -60,10 +60,11 @@ def estimate_payload(residual: np.ndarray, q: np.ndarray, arm_model: ArmModel | 
                      min_sensitivity: float = 0.5) -> PayloadEstimate:
     """Least-squares held mass per step from one arm's residual torque (T, 7).
 
-    ``window`` steps centred on each step are solved together (configurations differ, so
-    more of the COM is observable); ``joints`` (1-based) restricts the equations to some
-    joints; steps whose mass sensitivity ||d tau / d m|| is below ``min_sensitivity`` [Nm/kg]
-    give NaN instead of a guess.
+    ``window`` steps centred on each step are solved together (averages noise; in
+    ``free_com`` mode the COM offset is taken in the base frame, so keep the window short
+    against the arm's rotation); ``joints`` (1-based) restricts the equations to some joints;
+    steps whose mass sensitivity ||d tau / d m|| is below ``min_sensitivity`` [Nm/kg] give NaN
+    instead of a guess.
     """
     residual = np.asarray(residual, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
     q = np.asarray(q, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
@@ -111,9 +112,12 @@ def _window_sum(x: np.ndarray, window: int) -> np.ndarray:
 
 
 def estimate_held_mass(robot_state: np.ndarray, joint_torque: np.ndarray, arm: str = "left",
-                       model: DualArmModel | None = None, **kwargs) -> PayloadEstimate:
+                       model: DualArmModel | None = None, timestamps: np.ndarray | None = None,
+                       unloaded: np.ndarray | None = None, **kwargs) -> PayloadEstimate:
     """Payload of one arm straight from dataset arrays: robot_state (T, 16), joint_torque
-    (T, 14). Keyword arguments go to :func:`estimate_payload`."""
+    (T, 14). With ``timestamps`` and an ``unloaded`` mask (steps where the arm holds nothing,
+    e.g. before the grasp) a speed-proportional torque is fitted there and removed first
+    (:func:`fit_velocity_torque`). Other keyword arguments go to :func:`estimate_payload`."""
     model = model or default_model()
     state = np.asarray(robot_state, dtype=np.float64)
     torque = np.asarray(joint_torque, dtype=np.float64)
@@ -124,4 +128,28 @@ def estimate_held_mass(robot_state: np.ndarray, joint_torque: np.ndarray, arm: s
     q = state[:, arm_joint_slice(arm)]
     tau_grav = arm_model.gravity_torque(q, state[:, gripper_column(arm)])
     residual = torque[:, arm_joint_slice(arm)] - tau_grav
+    if unloaded is not None:
+        if timestamps is None:
+            raise ValueError("estimate_held_mass: the velocity fit (unloaded=...) needs "
+                             "timestamps")
+        qd = np.gradient(q, np.asarray(timestamps, dtype=np.float64), axis=0)
+        residual = residual - fit_velocity_torque(residual, qd, unloaded) * qd
     return estimate_payload(residual, q, arm_model, **kwargs)
+
+
+def fit_velocity_torque(residual: np.ndarray, qd: np.ndarray, unloaded: np.ndarray) -> np.ndarray:
+    """Per-joint coefficient b [Nm s/rad] of the torque that follows joint speed (viscous
+    friction, or a servo's tracking lag), fitted by least squares on ``unloaded`` steps where
+    the arm holds nothing (e.g. before the grasp): residual_j ~= b_j * qd_j there.
+    Subtract ``b * qd`` from the residual before :func:`estimate_payload`."""
+    residual = np.asarray(residual, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
+    qd = np.asarray(qd, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
+    unloaded = np.asarray(unloaded, dtype=bool).reshape(-1)
+    if not len(residual) == len(qd) == len(unloaded):
+        raise ValueError(f"residual, qd and unloaded must have the same length, found "
+                         f"{len(residual)}, {len(qd)}, {len(unloaded)}")
+    r, v = residual[unloaded], qd[unloaded]
+    energy = np.einsum("tj,tj->j", v, v)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        b = np.where(energy > 1e-9, np.einsum("tj,tj->j", v, r) / energy, 0.0)
+    return b

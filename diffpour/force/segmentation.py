@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
-from scipy.signal import find_peaks, savgol_filter
+from scipy.signal import find_peaks, peak_widths, savgol_filter
 
 from diffpour.force.arms import arm_joint_slice, joint_column
 
@@ -48,6 +48,8 @@ class SegmentationConfig:
     min_prominence: float = 0.05  # absolute floor in signal units (Nm, or Nm/s for rate)
     min_distance_s: float = 1.0  # smallest spacing between two events
     n_events: int = 3
+    selection: str = "prominence"  # prominence | first_then_prominence (see _select)
+    timing: str = "peak"  # peak (the extremum) | rise (half-way up its flank)
     sync_tolerance_s: float = 0.5  # multi-joint: extrema this close count as simultaneous
     min_joints: int = 2  # multi-joint: joints that must share an extremum
     default_dt: float = 0.1  # step length when an episode has no timestamps [s]
@@ -61,6 +63,8 @@ class SegmentationConfig:
             "smoothing": ("savgol", "gaussian", "none"),
             "signal": ("torque", "rate"),
             "polarity": ("both", "max", "min"),
+            "selection": ("prominence", "first_then_prominence"),
+            "timing": ("peak", "rise"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -210,24 +214,31 @@ def _robust_range(x: np.ndarray) -> float:
 
 
 def find_extrema(
-    x: np.ndarray, prominence: float, distance: int, polarity: str = "both"
+    x: np.ndarray, prominence: float, distance: int, polarity: str = "both",
+    timing: str = "peak",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Indices and absolute prominences of the maxima/minima of a 1-d signal.
 
     ``prominence`` and ``distance`` (steps, >= 1) are passed to ``find_peaks``; with
     ``polarity='both'`` maxima and minima are pooled, and of two extrema closer than
-    ``distance`` only the more prominent one is kept.
+    ``distance`` only the more prominent one is kept. ``timing='rise'`` reports each extremum
+    where its rising flank crosses half its prominence (when the change began, rather than
+    when it culminated).
     """
     x = np.asarray(x, dtype=np.float64)
     distance = max(int(distance), 1)
-    found = []
+    found, rise = [], {}
     for sign, wanted in ((1.0, ("both", "max")), (-1.0, ("both", "min"))):
-        if polarity in wanted:
-            peaks, props = find_peaks(sign * x, prominence=max(prominence, 1e-12),
-                                      distance=distance)
-            found += list(zip(peaks.tolist(), props["prominences"].tolist(), strict=True))
+        if polarity not in wanted:
+            continue
+        peaks, props = find_peaks(sign * x, prominence=max(prominence, 1e-12), distance=distance)
+        found += list(zip(peaks.tolist(), props["prominences"].tolist(), strict=True))
+        if timing == "rise" and len(peaks):
+            left = peak_widths(sign * x, peaks, rel_height=0.5, prominence_data=(
+                props["prominences"], props["left_bases"], props["right_bases"]))[2]
+            rise.update({int(p): int(np.ceil(li)) for p, li in zip(peaks, left, strict=True)})
     kept = _keep_separated(found, distance)
-    idx = np.array([i for i, _ in kept], dtype=np.int64)
+    idx = np.array([rise.get(i, i) for i, _ in kept], dtype=np.int64)
     prom = np.array([p for _, p in kept], dtype=np.float64)
     order = np.argsort(idx)
     return idx[order], prom[order]
@@ -249,15 +260,33 @@ def _detector_signal(torque: np.ndarray, dt: float, cfg: SegmentationConfig) -> 
     return smoothed
 
 
+def _select(candidates: list[tuple[int, float]], n_events: int, selection: str) -> list[int]:
+    """Positions (into ``candidates``) of the chosen events, in time order.
+
+    prominence: the n_events most prominent (the thesis's three prominent peaks).
+    first_then_prominence: the earliest candidate is the first event (motion onset shows as the
+    first departure from rest, not necessarily a large one), the rest are the most prominent
+    of the later candidates.
+    """
+    by_score = sorted(range(len(candidates)), key=lambda k: -candidates[k][1])
+    if selection == "prominence" or not candidates:
+        chosen = by_score[:n_events]
+    else:
+        first = min(range(len(candidates)), key=lambda k: candidates[k][0])
+        later = [k for k in by_score if candidates[k][0] > candidates[first][0]]
+        chosen = [first] + later[: n_events - 1]
+    return sorted(chosen, key=lambda k: candidates[k][0])
+
+
 def _events_from_candidates(
     candidates: list[tuple[int, float]],
     timestamps: np.ndarray,
     n_events: int,
     joints: list[list[int]] | None = None,
+    selection: str = "prominence",
 ) -> KeyEvents:
-    """The n_events best candidates in time order; unfilled slots are missing."""
-    chosen = sorted(sorted(range(len(candidates)), key=lambda k: -candidates[k][1])[:n_events],
-                    key=lambda k: candidates[k][0])
+    """The chosen candidates in time order; unfilled slots are missing."""
+    chosen = _select(candidates, n_events, selection)
     indices = np.full(n_events, -1, dtype=np.int64)
     times = np.full(n_events, np.nan)
     scores = np.full(n_events, np.nan)
@@ -288,9 +317,9 @@ def detect_key_events(
     polarity = "max" if cfg.signal == "rate" else cfg.polarity
     distance = max(int(round(cfg.min_distance_s / dt)), 1)
     threshold = max(cfg.prominence * scale, cfg.min_prominence)
-    idx, prom = find_extrema(signal, threshold, distance, polarity)
+    idx, prom = find_extrema(signal, threshold, distance, polarity, cfg.timing)
     candidates = list(zip(idx.tolist(), (prom / scale).tolist(), strict=True))
-    return _events_from_candidates(candidates, t, cfg.n_events)
+    return _events_from_candidates(candidates, t, cfg.n_events, selection=cfg.selection)
 
 
 def detect_key_events_multi_joint(
@@ -318,7 +347,7 @@ def detect_key_events_multi_joint(
         if scale <= 0:
             continue
         threshold = max(cfg.prominence * scale, cfg.min_prominence)
-        idx, prom = find_extrema(signal[:, col], threshold, distance, polarity)
+        idx, prom = find_extrema(signal[:, col], threshold, distance, polarity, cfg.timing)
         pooled += [(i, p / scale, joint) for i, p in zip(idx.tolist(), prom.tolist(), strict=True)]
     tolerance = max(int(round(cfg.sync_tolerance_s / dt)), 0)
     groups = _group_synchronized(pooled, tolerance)
@@ -331,7 +360,8 @@ def detect_key_events_multi_joint(
         candidates.append((index, float(weights.sum())))
         members[index] = sorted(j for _, _, j in group)
     kept = _keep_separated(candidates, distance)
-    return _events_from_candidates(kept, t, cfg.n_events, [members[i] for i, _ in kept])
+    return _events_from_candidates(kept, t, cfg.n_events, [members[i] for i, _ in kept],
+                                   cfg.selection)
 
 
 def _group_synchronized(pooled: list[tuple[int, float, int]], tolerance: int):

@@ -110,7 +110,10 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
             raise ValueError(
                 f"normalizer has no field for {missing}; fields: {sorted(normalizer.keys())}"
             )
-        self.normalizer.load_state_dict(normalizer.state_dict())
+        # A fresh copy: fields of an earlier normalizer must not linger.
+        fresh = LinearNormalizer().to(self.device)
+        fresh.load_state_dict(normalizer.state_dict())
+        self.normalizer = fresh
 
     def _require_normalizer(self) -> None:
         if "action" not in self.normalizer:

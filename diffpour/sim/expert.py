@@ -49,6 +49,7 @@ class ExpertParams:
     right_pitch: float  # [rad] the same for the right hand and the target
     right_yaw: float  # [rad] heading of the right arm's grasp: from the side, out of the way
     pregrasp_distance: float  # [m] stand-off along the approach axis
+    hover_height: float  # [m] above the stand-off point, where the reach starts descending
     grasp_height: float  # fraction of the container height
     close_time: float  # [s]
     hold_xyz: tuple[float, float, float]  # where the right arm holds the target (centre)
@@ -59,6 +60,7 @@ class ExpertParams:
     pour_angle: float  # [rad]
     pour_time: float  # [s] to reach the pour angle
     settle_wait: float  # [s] to wait once the source is empty
+    max_stream: int  # grains in the air above which the tilt pauses
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> ExpertParams:
@@ -69,6 +71,7 @@ class ExpertParams:
             right_pitch=math.radians(rng.uniform(30.0, 42.0)),
             right_yaw=math.radians(rng.uniform(65.0, 85.0)),
             pregrasp_distance=float(rng.uniform(0.07, 0.11)),
+            hover_height=float(rng.uniform(0.08, 0.14)),
             grasp_height=float(rng.uniform(0.45, 0.6)),
             close_time=float(rng.uniform(0.6, 1.0)),
             hold_xyz=(
@@ -77,12 +80,13 @@ class ExpertParams:
                 float(rng.uniform(0.10, 0.15)),
             ),
             lift_height=float(rng.uniform(0.05, 0.09)),
-            lip_offset=float(rng.uniform(0.0, 0.01)),
+            lip_offset=float(rng.uniform(0.008, 0.018)),
             lip_height_start=float(rng.uniform(0.115, 0.13)),
             lip_height_pour=float(rng.uniform(0.012, 0.025)),
             pour_angle=math.radians(rng.uniform(115.0, 135.0)),
             pour_time=float(rng.uniform(5.0, 8.0)),
             settle_wait=float(rng.uniform(0.5, 1.5)),
+            max_stream=int(rng.integers(3, 7)),
         )
 
 
@@ -213,6 +217,10 @@ class ScriptedExpert:
     def _reach_and_grasp(self, arm: str, name: str, reach: Phase, grasp: Phase) -> Iterator:
         pos, rot, approach = self._grasp_pose(arm, name)
         pre = pos - self.params.pregrasp_distance * approach + np.array([0.0, 0.0, 0.03])
+        # Come from above the stand-off point: a straight line from home could sweep the
+        # fingers through the container.
+        yield from self._move(arm, pre + np.array([0.0, 0.0, self.params.hover_height]), rot,
+                              reach)
         yield from self._move(arm, pre, rot, reach)
         yield from self._move(arm, pos, rot, reach)
         yield from self._gripper(arm, 1.0, grasp, hold=0.5)
@@ -271,28 +279,35 @@ class ScriptedExpert:
             if angle >= math.pi / 2:
                 return p.lip_height_pour
             drop = min(src_geom.height * math.cos(angle), reach / max(math.tan(angle), 1e-6))
-            return max(p.lip_height_pour, min(p.lip_height_start, drop + 0.015))
+            return max(p.lip_height_pour, min(p.lip_height_start, drop + 0.025))
 
-        def pour_pose(angle: float):
-            lip = np.array([target_axis[0], target_axis[1], rim_z + lip_height(angle)])
+        def pour_pose(angle: float, lift: float = 0.0):
+            lip = np.array([target_axis[0], target_axis[1], rim_z + lip_height(angle) + lift])
             rot = axis_rotation(tilt_axis, angle)
             self.planned_source = (lip - rot @ lip_offset, rot @ s_rot)
             return self._tcp_for_container(rel_s, *self.planned_source)
 
         yield from self._move("left", *pour_pose(0.0), Phase.APPROACH)
+        # Re-read the grasp (the cup may have slid a little in the fingers during the carry)
+        # and settle smoothly onto the corrected pose.
+        rel_s = self._relative("left", "source")
+        yield from self._move("left", *pour_pose(0.0), Phase.APPROACH)
         yield from self._wait(Phase.APPROACH, 0.3)
 
-        # Tilt briskly until just before the grains start to flow, then slowly.
+        # Tilt briskly until just before the grains start to flow, then slowly, pausing
+        # while a stream is in the air (as a person pouring watches the flow).
         self.phase = Phase.POUR
         onset = math.radians(55.0)
         n_fast = max(1, round(0.3 * p.pour_time / self.dt))
-        n_slow = max(1, round(0.7 * p.pour_time / self.dt))
         for i in range(1, n_fast + 1):
             self._goto_pose("left", *pour_pose(onset * min_jerk(i / n_fast)))
             yield
-        for i in range(1, n_slow + 1):
-            s = i / n_slow
-            self._goto_pose("left", *pour_pose(onset + (p.pour_angle - onset) * s))
+        rate = (p.pour_angle - onset) / (0.7 * p.pour_time)
+        angle = onset
+        while angle < p.pour_angle:
+            if self.env.info()["grains"]["flight"] <= p.max_stream:
+                angle = min(p.pour_angle, angle + rate * self.dt)
+            self._goto_pose("left", *pour_pose(angle))
             yield
 
         # Wait until the source is empty and nothing is in the air; tilt further if needed.
@@ -305,10 +320,16 @@ class ScriptedExpert:
                 break
         yield from self._wait(Phase.WAIT, p.settle_wait)
 
+        # Turn upright: re-read the grasp (the cup may have slid in the fingers while
+        # pouring), rise off the target first, then rotate back about the lip.
+        rel_s = self._relative("left", "source")
+        yield from self._move("left", *pour_pose(angle), Phase.UPRIGHT)
         n = max(1, round(0.7 * p.pour_time / self.dt))
         self.phase = Phase.UPRIGHT
         for i in range(1, n + 1):
-            self._goto_pose("left", *pour_pose(angle * (1.0 - min_jerk(i / n))))
+            s = i / n
+            lift = 0.03 * min(1.0, 3.0 * s)
+            self._goto_pose("left", *pour_pose(angle * (1.0 - min_jerk(s)), lift))
             yield
         # Back off the target before heading home.
         s_pos, s_rot = self._container_pose("source")
@@ -369,6 +390,7 @@ def run_expert_episode(env: PouringEnv, seed: int, max_steps: int | None = None,
                 "grains_source": g["source"],
                 "grains_target": g["target"],
                 "grains_spilled": g["spilled"],
+                "grains_flight": g["flight"],
                 "object_state": info["object_state"],
             })
         obs, _, terminated, truncated, info = env.step(action)

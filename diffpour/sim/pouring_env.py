@@ -45,13 +45,29 @@ _IK_SEED_RIGHT = np.array([0.5, 0.3, -0.4, -1.9, -0.1, 0.15, 0.3])
 _MIRROR = np.array([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
 
 
+def _ensure_headless_gl() -> None:
+    """Use EGL even when mujoco was imported before MUJOCO_GL was set (no display here)."""
+    if os.environ.get("DISPLAY") or os.environ.get("MUJOCO_GL", "egl").lower() != "egl":
+        return
+    from mujoco.rendering.classic import gl_context
+
+    if gl_context.GLContext is not None and gl_context.GLContext.__module__.startswith(
+        "mujoco.egl"
+    ):
+        return
+    import mujoco.egl
+
+    gl_context.GLContext = mujoco.egl.GLContext
+
+
 def grasp_rotation(yaw: float, pitch: float) -> np.ndarray:
     """TCP rotation approaching along heading ``yaw``, tilted ``pitch`` downwards.
 
     z (approach) points forward and down, y (closing) is horizontal, x (wrist camera side)
     points up.
     """
-    z = np.array([math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), -math.sin(pitch)])
+    cp = math.cos(pitch)
+    z = np.array([cp * math.cos(yaw), cp * math.sin(yaw), -math.sin(pitch)])
     y = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
     return np.column_stack([np.cross(y, z), y, z])
 
@@ -81,6 +97,13 @@ class PouringEnvConfig:
     thresholds: SubtaskThresholds = field(default_factory=SubtaskThresholds)
 
     def __post_init__(self):
+        # Plain mappings (from Hydra or JSON) become the nested dataclasses.
+        if isinstance(self.scene, dict):
+            self.scene = SceneConfig(**self.scene)
+        if isinstance(self.thresholds, dict):
+            self.thresholds = SubtaskThresholds(**self.thresholds)
+        self.image_size = tuple(int(v) for v in self.image_size)
+        self.cameras = tuple(self.cameras)
         lo, hi = self.n_grains
         if not 1 <= lo <= hi <= self.scene.n_grains_max:
             raise ValueError(
@@ -128,11 +151,17 @@ class PouringEnv:
         jid = [m.joint(f"{arm}/A{i}").id for arm in ARMS for i in range(1, 8)]
         self.arm_qpos = np.array([m.jnt_qposadr[j] for j in jid])
         self.arm_dof = np.array([m.jnt_dofadr[j] for j in jid])
-        self.arm_act = np.array([m.actuator(f"{arm}/A{i}").id for arm in ARMS for i in range(1, 8)])
+        self.arm_act = np.array(
+            [m.actuator(f"{arm}/A{i}").id for arm in ARMS for i in range(1, 8)]
+        )
         self.grip_act = np.array([m.actuator(f"{arm}/gripper").id for arm in ARMS])
-        self.finger_qpos = np.array([m.jnt_qposadr[m.joint(f"{arm}/finger_left").id] for arm in ARMS])
+
+        def qadr(joint: str) -> int:
+            return int(m.jnt_qposadr[m.joint(joint).id])
+
+        self.finger_qpos = np.array([qadr(f"{arm}/finger_left") for arm in ARMS])
         self.finger_qpos_all = np.array(
-            [m.jnt_qposadr[m.joint(f"{arm}/finger_{s}").id] for arm in ARMS for s in ("left", "right")]
+            [qadr(f"{arm}/finger_{side}") for arm in ARMS for side in ("left", "right")]
         )
         self.tcp_site = np.array([m.site(f"{arm}/tcp").id for arm in ARMS])
         n = self.config.scene.n_grains_max
@@ -249,9 +278,11 @@ class PouringEnv:
         self.gripper_cmd = np.zeros(2)
         mujoco.mj_forward(self.model, self.data)
         self._torque = self.data.qfrc_actuator[self.arm_dof].copy()
+        self._peak_container_force = 0.0
         for _ in range(round(self.config.settle_time / self.dt)):
             self._physics_step()
         self.data.time = 0.0
+        self._peak_container_force = 0.0
         self.step_count = 0
         self.phase = -1
         self.tracker.reset()
@@ -263,6 +294,8 @@ class PouringEnv:
     # -- stepping ------------------------------------------------------------------------
     def _physics_step(self) -> None:
         mujoco.mj_step(self.model, self.data)
+        # Impacts last a few milliseconds: watch the container contact at every physics step.
+        self._peak_container_force = max(self._peak_container_force, self._container_force())
         measured = self.data.qfrc_actuator[self.arm_dof]
         std = self.config.torque_noise_std
         if std > 0:
@@ -291,6 +324,7 @@ class PouringEnv:
 
     def step(self, action: np.ndarray):
         self.apply_action(action)
+        self._peak_container_force = 0.0
         for _ in range(self.n_substeps):
             self._physics_step()
         self.step_count += 1
@@ -333,11 +367,29 @@ class PouringEnv:
         return count_grains(pts, np.linalg.norm(vel, axis=1), self._pose("source"),
                             self._pose("target"), scfg.source, scfg.target)
 
-    def _contacts(self) -> dict:
-        """Holding flags and the normal force between the containers, from active contacts."""
+    def _container_force(self) -> float:
+        """Total normal force between the two containers now [N]."""
         m, d = self.model, self.data
         ncon = d.ncon
-        result = {"left_holds_source": False, "right_holds_target": False, "container_force": 0.0}
+        if ncon == 0:
+            return 0.0
+        bodies = m.geom_bodyid[d.contact.geom[:ncon]]
+        src, tgt = self.body["source"], self.body["target"]
+        pair = np.flatnonzero(((bodies[:, 0] == src) & (bodies[:, 1] == tgt))
+                              | ((bodies[:, 0] == tgt) & (bodies[:, 1] == src)))
+        total = 0.0
+        force = np.zeros(6)
+        for i in pair:
+            mujoco.mj_contactForce(m, d, int(i), force)
+            total += abs(force[0])
+        return total
+
+    def _contacts(self) -> dict:
+        """Holding flags from active contacts and the peak container contact force."""
+        m, d = self.model, self.data
+        ncon = d.ncon
+        result = {"left_holds_source": False, "right_holds_target": False,
+                  "container_force": self._peak_container_force}
         if ncon == 0:
             return result
         geom = d.contact.geom[:ncon]
@@ -357,14 +409,6 @@ class PouringEnv:
                 for f in self.finger_bodies[arm]
             ]
             result[f"{arm}_holds_{obj}"] = all(touching) and not on_table[obj]
-        pair = np.flatnonzero(((bodies[:, 0] == src) & (bodies[:, 1] == tgt))
-                              | ((bodies[:, 0] == tgt) & (bodies[:, 1] == src)))
-        force = np.zeros(6)
-        total = 0.0
-        for i in pair:
-            mujoco.mj_contactForce(m, d, int(i), force)
-            total += abs(force[0])
-        result["container_force"] = total
         return result
 
     def _scene_state(self, tilt_rate: float) -> SceneState:
@@ -409,7 +453,7 @@ class PouringEnv:
         jacp = np.zeros((3, m.nv))
         jacr = np.zeros((3, m.nv))
         out = []
-        for k, arm in enumerate(ARMS):
+        for k in range(len(ARMS)):
             mujoco.mj_jacSite(m, d, jacp, jacr, int(self.tcp_site[k]))
             dofs = self.arm_dof[7 * k : 7 * k + 7]
             jac = np.vstack([jacp[:, dofs], jacr[:, dofs]])
@@ -451,6 +495,7 @@ class PouringEnv:
             raise ValueError(f"PouringEnv.render: unknown camera {camera!r}, expected one of "
                              f"{sorted(self.cam_ids)}")
         if self._renderer is None:
+            _ensure_headless_gl()
             h, w = self.config.image_size
             self._renderer = mujoco.Renderer(self.model, height=h, width=w)
         self._renderer.update_scene(self.data, camera=camera)

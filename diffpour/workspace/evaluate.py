@@ -101,9 +101,7 @@ def evaluate(eval_cfg: DictConfig, overrides: list[str]) -> dict[str, Any]:
     (output_dir / EVAL_CONFIG).write_text(OmegaConf.to_yaml(cfg, resolve=True), encoding="utf-8")
 
     device = resolve_device(eval_cfg.device)
-    policy = load_policy(checkpoint, cfg, use_ema=eval_cfg.use_ema, source=source)
-    if policy.device != device:
-        policy.to(device)
+    policy = load_policy(checkpoint, cfg, use_ema=eval_cfg.use_ema, source=source).to(device)
     runner_cfg = cfg.task.get("eval_runner") or cfg.task.env_runner
     runner = instantiate(runner_cfg, output_dir=str(output_dir))
     torch.manual_seed(int(cfg.training.seed))

@@ -116,7 +116,9 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
             dataset, generator=generator, worker_init_fn=_seed_worker, **kwargs
         )
 
-    def _configure_determinism(self) -> None:
+    def _configure_torch(self) -> None:
+        if self.cfg.training.get("num_threads"):
+            torch.set_num_threads(int(self.cfg.training.num_threads))
         if self.cfg.training.deterministic:
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
             torch.use_deterministic_algorithms(True)
@@ -176,7 +178,7 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
 
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
-        self._configure_determinism()
+        self._configure_torch()
         device = resolve_device(cfg.training.device)
         self.topk.save_dir = self.checkpoint_dir
         self.write_config()
@@ -212,15 +214,20 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
             if self.ema_model is not None:
                 self.ema_model.set_normalizer(normalizer)
 
-        _module_to(self.model, device)
+        self.model.to(device)
         if self.ema_model is not None:
-            _module_to(self.ema_model, device)
+            self.ema_model.to(device)
         _optimizer_to(self.optimizer, device)
 
+        # Setting up the runner and wandb must not shift the random streams of a resumed run.
+        rng_state = capture_rng_state()
         env_runner = instantiate(cfg.task.env_runner, output_dir=str(self.output_dir))
         json_logger = JsonLogger(self.output_dir / LOG_FILE)
         json_logger.truncate_after(self.global_step - 1)
         wandb_run = self._start_wandb()
+        restore_rng_state(rng_state)
+        if self.epoch >= cfg.training.num_epochs:
+            tqdm.tqdm.write(f"{self.output_dir}: all {self.epoch} epochs are done already")
         last_log: dict[str, Any] = {}
         epochs_this_run = 0
         max_epochs_per_run = cfg.training.max_epochs_per_run
@@ -325,13 +332,6 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         new_name, evicted = self.topk.propose(self.epoch, metrics)
         latest = self.save_checkpoint()
         self.topk.commit(latest, new_name, evicted)
-
-
-def _module_to(module: torch.nn.Module, device: torch.device) -> None:
-    """``module.to(device)``, skipped when every tensor is already there."""
-    tensors = [*module.parameters(), *module.buffers()]
-    if any(t.device != device for t in tensors):
-        module.to(device)
 
 
 def _optimizer_to(optimizer: torch.optim.Optimizer, device: torch.device) -> None:

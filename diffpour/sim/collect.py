@@ -1,0 +1,204 @@
+"""Collects scripted demonstrations into a ``kuka_pouring`` replay buffer.
+
+    python -m diffpour.sim.collect n_episodes=100 output=data/sim_pouring.zarr n_workers=2
+
+``n_episodes`` is the number of successful demonstrations the store should hold: running
+the same command again after an interruption continues where it stopped (seeds already
+tried, successful or not, are skipped). Failed demonstrations are not stored; the summary
+says how many failed and why. Workers are separate processes, each with its own simulator.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections import Counter
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from diffpour.common.replay_buffer import ReplayBuffer
+
+ATTRS_KEY = "sim_collection"
+STEP_KEYS_INT = (
+    "phase", "grains_source", "grains_target", "grains_spilled", "grains_flight"
+)
+
+_worker_env = None
+
+
+def episode_arrays(steps: list[dict], cameras) -> dict[str, np.ndarray]:
+    """Stacks an expert episode's per-step dicts into the dataset schema."""
+    data = {cam: np.stack([s[cam] for s in steps]).astype(np.uint8) for cam in cameras}
+    data["robot_state"] = np.stack([s["robot_state"] for s in steps]).astype(np.float32)
+    data["joint_torque"] = np.stack([s["joint_torque"] for s in steps]).astype(np.float32)
+    data["ee_wrench"] = np.stack([s["ee_wrench"] for s in steps]).astype(np.float32)
+    data["action"] = np.stack([s["action"] for s in steps]).astype(np.float32)
+    data["timestamp"] = np.array([s["timestamp"] for s in steps], dtype=np.float64)
+    for key in STEP_KEYS_INT:
+        data[key] = np.array([s[key] for s in steps], dtype=np.int32)
+    data["object_state"] = np.stack([s["object_state"] for s in steps]).astype(np.float32)
+    return data
+
+
+def _init_worker(env_kwargs: dict) -> None:
+    global _worker_env
+    from diffpour.sim.pouring_env import PouringEnv
+
+    _worker_env = PouringEnv(**env_kwargs)
+
+
+def _run_seed(seed: int) -> dict[str, Any]:
+    from diffpour.sim.expert import run_expert_episode
+
+    env = _worker_env
+    success, info, steps = run_expert_episode(env, seed=seed)
+    result = {
+        "seed": seed,
+        "success": success,
+        "failure_mode": info["failure_mode"] if not success else "none",
+        "grains": info["grains"],
+        "n_steps": len(steps),
+    }
+    if success:
+        result["data"] = episode_arrays(steps, env.config.cameras)
+    return result
+
+
+def _open_store(output: str | os.PathLike) -> ReplayBuffer:
+    path = Path(output)
+    if path.exists() and not path.is_dir():
+        raise FileExistsError(f"collect: output {path} exists and is not a zarr directory")
+    if path.is_dir() and any(path.iterdir()):
+        return ReplayBuffer.open(path, mode="a")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return ReplayBuffer.create(path)
+
+
+def _seeds(start: int, tried: set[int]) -> Iterator[int]:
+    seed = start
+    while True:
+        if seed not in tried:
+            yield seed
+        seed += 1
+
+
+def _record(rb: ReplayBuffer, state: dict, result: dict) -> None:
+    state["tried"].append(int(result["seed"]))
+    if result["success"]:
+        state["episode_seeds"].append(int(result["seed"]))
+    else:
+        state["failures"][str(result["seed"])] = result["failure_mode"]
+    rb.attrs[ATTRS_KEY] = state
+
+
+def collect_demonstrations(
+    output: str | os.PathLike,
+    n_episodes: int,
+    seed_offset: int = 0,
+    n_workers: int = 1,
+    render_size: tuple[int, int] = (240, 320),
+    max_attempts: int | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Fills the store at ``output`` up to ``n_episodes`` successful demonstrations.
+
+    Returns a summary: episodes in the store, successes and failures of this call, the
+    failure modes. ``max_attempts`` bounds the seeds tried in this call (default
+    ``3 * missing + 10``).
+    """
+    if n_episodes < 0:
+        raise ValueError(f"collect: n_episodes must be >= 0, found {n_episodes}")
+    if n_workers < 1:
+        raise ValueError(f"collect: n_workers must be >= 1, found {n_workers}")
+    env_kwargs = {**(env_kwargs or {}), "image_size": tuple(int(v) for v in render_size)}
+    rb = _open_store(output)
+    state = dict(rb.attrs.get(ATTRS_KEY, {}))
+    state.setdefault("tried", [])
+    state.setdefault("episode_seeds", [])
+    state.setdefault("failures", {})
+    # An interrupted append may have committed an episode whose seed was not recorded.
+    state["episode_seeds"] = state["episode_seeds"][: rb.n_episodes]
+    missing = max(0, n_episodes - rb.n_episodes)
+    summary = {"output": str(output), "added": 0, "failed": 0, "failure_modes": {}}
+    if missing == 0:
+        summary["episodes"] = rb.n_episodes
+        return summary
+    max_attempts = max_attempts or 3 * missing + 10
+    seeds = _seeds(seed_offset, set(state["tried"]))
+    modes: Counter = Counter()
+    bar = tqdm(total=missing, desc="demonstrations", unit="demo", disable=not progress)
+
+    def handle(result: dict) -> None:
+        if result["success"] and summary["added"] < missing:
+            rb.add_episode(result["data"])
+            summary["added"] += 1
+            bar.update(1)
+        elif not result["success"]:
+            summary["failed"] += 1
+            modes[result["failure_mode"]] += 1
+            bar.set_postfix(failed=summary["failed"])
+        else:
+            return  # a surplus success from a parallel worker: its seed stays untried
+        _record(rb, state, result)
+
+    attempts = [next(seeds) for _ in range(max_attempts)]
+    try:
+        if n_workers == 1:
+            _init_worker(env_kwargs)
+            for seed in attempts:
+                handle(_run_seed(seed))
+                if summary["added"] >= missing:
+                    break
+        else:
+            ctx = mp.get_context("spawn")  # a forked EGL context is not usable
+            with ctx.Pool(n_workers, initializer=_init_worker, initargs=(env_kwargs,)) as pool:
+                for result in pool.imap_unordered(_run_seed, attempts):
+                    handle(result)
+                    if summary["added"] >= missing:
+                        pool.terminate()
+                        break
+    finally:
+        bar.close()
+    summary["episodes"] = rb.n_episodes
+    summary["failure_modes"] = dict(modes)
+    if summary["added"] < missing:
+        summary["warning"] = (
+            f"only {summary['added']} of {missing} demonstrations after {max_attempts} seeds"
+        )
+    return summary
+
+
+def _main() -> None:
+    import hydra
+    from omegaconf import DictConfig, OmegaConf
+
+    @hydra.main(version_base=None, config_path="../../conf", config_name="collect")
+    def main(cfg: DictConfig) -> None:
+        env_kwargs = OmegaConf.to_container(cfg.env, resolve=True) if cfg.get("env") else {}
+        summary = collect_demonstrations(
+            output=hydra.utils.to_absolute_path(cfg.output),
+            n_episodes=int(cfg.n_episodes),
+            seed_offset=int(cfg.seed_offset),
+            n_workers=int(cfg.n_workers),
+            render_size=tuple(cfg.render_size),
+            max_attempts=cfg.get("max_attempts"),
+            env_kwargs=env_kwargs,
+        )
+        print(
+            f"{summary['output']}: {summary['episodes']} demonstrations "
+            f"(+{summary['added']} now, {summary['failed']} failed: "
+            f"{summary['failure_modes'] or 'none'})"
+        )
+        if "warning" in summary:
+            print(f"warning: {summary['warning']}")
+
+    main()
+
+
+if __name__ == "__main__":
+    _main()

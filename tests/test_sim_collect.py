@@ -1,0 +1,83 @@
+"""Demonstration collection: a real zarr store in the kuka_pouring schema that
+PouringImageDataset accepts, resumable through the Hydra command line."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.dataset.pouring_image_dataset import PouringImageDataset
+from diffpour.sim.collect import ATTRS_KEY, collect_demonstrations
+
+REPO = Path(__file__).resolve().parents[1]
+SIZE = (48, 64)
+FEW_GRAINS = {"n_grains": (30, 40)}
+
+SHAPE_META = {
+    "obs": {
+        "camera_0": {"shape": [3, *SIZE], "type": "rgb"},
+        "camera_1": {"shape": [3, *SIZE], "type": "rgb"},
+        "camera_2": {"shape": [3, *SIZE], "type": "rgb"},
+        "robot_state": {"shape": [16], "type": "low_dim"},
+        "joint_torque": {"shape": [14], "type": "low_dim"},
+    },
+    "action": {"shape": [16]},
+}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    path = tmp_path_factory.mktemp("sim") / "demos.zarr"
+    summary = collect_demonstrations(path, n_episodes=1, n_workers=1, render_size=SIZE,
+                                     env_kwargs=FEW_GRAINS, progress=False)
+    assert summary["added"] == 1 and summary["episodes"] == 1
+    return path
+
+
+def test_store_has_the_dataset_schema(store):
+    rb = ReplayBuffer.open(store)
+    assert rb.n_episodes == 1
+    ep = rb.get_episode(0)
+    n = len(ep["action"])
+    assert n > 100
+    for cam in ("camera_0", "camera_1", "camera_2"):
+        assert ep[cam].shape == (n, *SIZE, 3) and ep[cam].dtype == np.uint8
+    assert ep["robot_state"].shape == (n, 16) and ep["robot_state"].dtype == np.float32
+    assert ep["joint_torque"].shape == (n, 14) and ep["ee_wrench"].shape == (n, 12)
+    assert ep["timestamp"].dtype == np.float64 and np.all(np.diff(ep["timestamp"]) > 0)
+    assert ep["object_state"].shape == (n, 14)
+    total = ep["grains_source"][0]
+    assert ep["grains_target"][-1] == total and ep["grains_spilled"][-1] == 0
+    # The action of a step is the next step's joint target: the arms follow it.
+    np.testing.assert_allclose(ep["robot_state"][1:, :14], ep["action"][:-1, :14], atol=0.03)
+    assert rb.attrs[ATTRS_KEY]["episode_seeds"] == [0]
+
+
+def test_pouring_image_dataset_accepts_the_store(store):
+    ds = PouringImageDataset(store, SHAPE_META, horizon=8, n_obs_steps=3, n_action_steps=6)
+    sample = ds[len(ds) // 2]
+    assert sample["obs"]["camera_0"].shape == (3, 3, *SIZE)
+    assert sample["obs"]["joint_torque"].shape == (3, 14)
+    assert sample["action"].shape == (8, 16)
+    normalizer = ds.get_normalizer()
+    assert normalizer["action"] is not None
+
+
+def test_cli_continues_an_existing_store_in_parallel(store):
+    cmd = [
+        sys.executable, "-m", "diffpour.sim.collect", "n_episodes=2", f"output={store}",
+        "n_workers=2", f"render_size=[{SIZE[0]},{SIZE[1]}]", "env.n_grains=[30,40]",
+    ]
+    out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "2 demonstrations" in out.stdout
+    rb = ReplayBuffer.open(store)
+    assert rb.n_episodes == 2
+    seeds = rb.attrs[ATTRS_KEY]["episode_seeds"]
+    assert len(set(seeds)) == 2 and seeds[0] == 0
+    # Already complete: nothing more is collected.
+    again = collect_demonstrations(store, n_episodes=2, progress=False)
+    assert again["added"] == 0 and again["episodes"] == 2

@@ -1,0 +1,86 @@
+"""The scripted expert on the default task: it succeeds, in the thesis's order, conserving
+grains, and the load of the filled container shows in the left arm's joint torques."""
+
+import mujoco
+import numpy as np
+import pytest
+
+import diffpour.sim  # noqa: F401  (selects headless rendering before mujoco loads)
+from diffpour.sim.expert import Phase, run_expert_episode
+from diffpour.sim.pouring_env import PouringEnv
+
+DEMO_SEED = 1
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = PouringEnv(cameras=())  # the default task; images are not needed here
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def demo(env):
+    success, info, steps = run_expert_episode(env, seed=DEMO_SEED)
+    return success, info, steps
+
+
+def test_expert_succeeds_through_every_subtask(demo):
+    success, info, steps = demo
+    assert success, info
+    assert all(info["subtasks"].values())
+    assert info["failure_mode"] == "none"
+    assert info["grains"]["target"] == info["grains"]["total"]
+
+
+def test_phases_run_in_order_right_grasp_first(demo):
+    _, _, steps = demo
+    phases = np.array([s["phase"] for s in steps])
+    assert np.all(np.diff(phases) >= 0)
+    assert set(range(Phase.RIGHT_REACH, Phase.RETURN_HOME + 1)) <= set(phases.tolist())
+    right_closed = np.flatnonzero(np.array([s["robot_state"][15] for s in steps]) > 0.5)
+    left_closed = np.flatnonzero(np.array([s["robot_state"][14] for s in steps]) > 0.5)
+    assert right_closed[0] < left_closed[0]
+
+
+def test_grains_are_conserved_at_every_step(demo, env):
+    _, info, steps = demo
+    total = info["grains"]["total"]
+    for s in steps:
+        assert s["grains_source"] + s["grains_target"] + s["grains_flight"] + \
+            s["grains_spilled"] == total
+    start, end = steps[0], steps[-1]
+    assert (start["grains_source"], start["grains_target"]) == (total, 0)
+    assert end["grains_flight"] == 0 and end["grains_spilled"] == 0
+
+
+def _step_at_end_of(steps, phase):
+    return max(i for i, s in enumerate(steps) if s["phase"] == phase)
+
+
+def test_left_torque_shows_the_filled_container(demo, env):
+    _, info, steps = demo
+    probe = mujoco.MjData(env.model)
+
+    def load_torque(step):
+        """Measured left-arm torque minus the arm's own gravity at the same posture."""
+        probe.qpos[env.arm_qpos] = step["robot_state"][:14]
+        mujoco.mj_forward(env.model, probe)
+        return step["joint_torque"][:7] - probe.qfrc_gravcomp[env.arm_dof[:7]]
+
+    grasped = steps[_step_at_end_of(steps, Phase.LEFT_GRASP)]  # closed, still on the table
+    lifted = steps[_step_at_end_of(steps, Phase.LEFT_LIFT)]  # held in the air
+    change = np.abs(load_torque(lifted) - load_torque(grasped))
+    assert change.max() > 0.5  # Nm: measurable, as in the thesis's torque plots
+    # The estimated wrench sees the weight of cup and grains (base frame, force on the TCP).
+    weight = (env.config.scene.source.mass + info["fill_mass"]) * 9.81
+    assert lifted["ee_wrench"][2] == pytest.approx(-weight, rel=0.35)
+    assert abs(grasped["ee_wrench"][2]) < 0.5 * weight
+    # The right arm holds the empty target meanwhile: its load is far smaller.
+    assert abs(lifted["ee_wrench"][8]) < 0.6 * weight
+
+
+@pytest.mark.parametrize("seed", [4, 7])
+def test_expert_succeeds_on_more_seeds(env, seed):
+    success, info, _ = run_expert_episode(env, seed=seed, record=False)
+    assert success, (seed, info["failure_mode"], info["grains"])

@@ -148,6 +148,9 @@ def worker(variant: str, args) -> dict:
         "unet": sum(p.numel() for p in policy.model.parameters()) / 1e6,
     }
     out["unet_step_fp32"] = time_unet_step(policy, args.unet_repeats, 3)
+    if args.unet_only:
+        out["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        return out
     for name, (cls, steps) in SCHEDULERS.items():
         policy.noise_scheduler = cls.from_config(policy.noise_scheduler.config)
         out["fp32"][name] = time_predict(
@@ -207,7 +210,7 @@ def report(results: list[dict]) -> None:
             f"condition, median {plain['median_ms']:.1f} ms (min {plain['min_ms']:.1f}) plain; "
             f"median / {BANDWIDTH_BOUND_MS:.0f} ms = {step / BANDWIDTH_BOUND_MS:.2f}"
         )
-        if "unet_step_bf16" in res:
+        if res.get("unet_step_bf16"):
             bf = res["unet_step_bf16"]["cached_cond"]
             print(
                 f"  UNet step bf16 weights: median {bf['median_ms']:.1f} ms "
@@ -227,6 +230,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--bf16", action="store_true", help="also time bf16 inference")
     parser.add_argument("--channels-last", action="store_true")
+    parser.add_argument("--unet-only", action="store_true", help="only the UNet step timing")
     parser.add_argument("--json", default=None, help="write the results to this file")
     parser.add_argument("--worker", choices=list(VARIANTS), help=argparse.SUPPRESS)
     args = parser.parse_args()

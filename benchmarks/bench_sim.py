@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import time
 from collections import Counter
 
@@ -23,14 +24,18 @@ from diffpour.sim.pouring_env import PouringEnv
 
 
 def timed_demo(seed: int, cameras, size) -> dict:
+    """One demonstration in this process: wall time, and CPU time of this process (the
+    renderer's threads included), which is what one free core would need when the machine
+    is shared."""
     env = PouringEnv(cameras=cameras, image_size=size)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     success, info, steps = run_expert_episode(env, seed=seed)
     wall = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     sim = steps[-1]["timestamp"] + env.control_dt
     env.close()
-    return {"wall_s": wall, "sim_s": sim, "rtf": sim / wall, "success": success,
-            "steps": len(steps)}
+    return {"wall_s": wall, "cpu_s": cpu, "sim_s": sim, "rtf": sim / wall,
+            "rtf_cpu": sim / cpu, "success": success, "steps": len(steps)}
 
 
 _env = None
@@ -85,10 +90,13 @@ def main() -> None:
                              "render_size": list(size)}
         print(f"demo seed {args.timing_seed}: {rendered['steps']} steps, "
               f"{rendered['sim_s']:.1f} s simulated")
-        print(f"physics + 3 renders {size[0]}x{size[1]} at 10 Hz: real-time factor "
-              f"{rendered['rtf']:.2f}, {rendered['wall_s']:.1f} s per demonstration")
-        print(f"physics only: real-time factor {physics['rtf']:.2f}, "
-              f"{physics['wall_s']:.1f} s per demonstration")
+        for label, r in (
+            (f"physics + 3 renders {size[0]}x{size[1]} at 10 Hz", rendered),
+            ("physics only", physics),
+        ):
+            print(f"{label}: real-time factor {r['rtf']:.2f} wall ({r['wall_s']:.1f} s per "
+                  f"demonstration), {r['rtf_cpu']:.2f} per CPU second ({r['cpu_s']:.1f} s)")
+        print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     if args.n_seeds > 0:
         start = time.perf_counter()
         rate = success_rate(args.n_seeds, args.workers, args.seed_offset)

@@ -4,7 +4,7 @@ defaults:
   - train_diffusion_unet_hybrid
   - _self_
 
-checkpoint: ???
+checkpoint: ???   # the checkpoint file (replaces the training config's checkpoint settings)
 use_ema: true
 device: auto
 output_dir: ${checkpoint_run_dir:${checkpoint}}/eval_${now:%Y.%m.%d-%H.%M.%S}

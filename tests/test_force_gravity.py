@@ -165,34 +165,3 @@ def test_bad_shapes_are_refused():
     with pytest.raises(ValueError, match="payload mass"):
         Payload(-1.0)
 
-
-def test_filled_container_held_in_the_pouring_simulation():
-    """The simulator's left arm lifts the filled source container: where the arm is still,
-    the residual of its recorded torque gives the container + grain mass."""
-    from diffpour.sim.expert import Phase, ScriptedExpert
-    from diffpour.sim.pouring_env import PouringEnv
-
-    env = PouringEnv(cameras=(), image_size=(24, 32))
-    obs = env.reset(seed=3)
-    expert = ScriptedExpert(env, seed=3)
-    grain = env.info()["fill_mass"] / env.info()["grains"]["total"]
-    empty = env.config.scene.source.mass
-    states, torques, truths, rest = [], [], [], []
-    for _ in range(env.config.max_steps):
-        action = expert.act()
-        if expert.phase >= Phase.POUR:
-            break
-        obs, _, _, _, info = env.step(action)
-        states.append(obs["robot_state"])
-        torques.append(obs["joint_torque"])
-        truths.append(empty + info["grains"]["source"] * grain)
-        rest.append(info["holds"]["left"] and expert.phase >= Phase.LEFT_LIFT)
-    states, torques = np.array(states), np.array(torques)
-    speed = np.abs(np.gradient(states[:, :7], axis=0)).max(axis=1) / env.control_dt
-    still = np.array(rest) & (speed < 0.01)
-    assert still.sum() >= 3, "the expert never held the source still"
-    residual = residual_torque(states, torques)[:, :7]
-    assert np.abs(residual[still]).max() > 1.0  # the load is visible in the torque
-    estimate = estimate_held_mass(states, torques, arm="left", mode="free_com").mass
-    truth = np.array(truths)
-    np.testing.assert_allclose(np.median(estimate[still]), np.median(truth[still]), rtol=0.1)

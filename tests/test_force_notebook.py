@@ -14,6 +14,7 @@ from omegaconf import OmegaConf
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.force.demo_data import ensure_demo_dataset
 from diffpour.force.evaluation import payload_errors, segmentation_errors
+from diffpour.force.gravity import residual_torque
 from diffpour.force.ground_truth import (
     container_mass,
     grain_mass,
@@ -21,7 +22,8 @@ from diffpour.force.ground_truth import (
     simulated_fill,
     true_held_mass,
 )
-from diffpour.force.segmentation import SegmentationConfig
+from diffpour.force.payload import estimate_held_mass
+from diffpour.force.segmentation import SegmentationConfig, resolve_phase_ids
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "torque_segmentation.ipynb"
@@ -101,10 +103,31 @@ def test_true_held_mass_of_a_simulated_demonstration(demo_dataset):
     assert grain_mass(episode, rb.attrs, 0) == pytest.approx(fill / count)
     held = true_held_mass(episode, rb.attrs, 0)
     grasp = grasp_index(episode, "left")
-    assert 0 < grasp < len(held)
-    assert np.all(held[:grasp] == 0)
-    assert held[grasp] == pytest.approx(container_mass(rb.attrs) + fill)
-    assert held[np.flatnonzero(held)[-1]] < held[grasp]  # the pour emptied it
+    lifted = np.flatnonzero(held)[0]
+    assert 0 < grasp < lifted < len(held)  # closed first, lifted later
+    assert np.all(held[:lifted] == 0)
+    assert held[lifted] == pytest.approx(container_mass(rb.attrs) + fill)
+    assert held[np.flatnonzero(held)[-1]] < held[lifted]  # the pour emptied it
+
+
+def test_filled_container_shows_in_the_residual_torque(demo_dataset):
+    """Where the simulated left arm holds the filled source still, the residual of its
+    recorded torque gives the container + grain mass."""
+    rb = simulated(demo_dataset)
+    episode = rb.get_episode(0)
+    held = true_held_mass(episode, rb.attrs, 0)
+    state, torque = episode["robot_state"], episode["joint_torque"]
+    t = episode["timestamp"]
+    speed = np.abs(np.gradient(state[:, :7], t, axis=0)).max(axis=1)
+    before_pour = np.arange(len(t)) < np.flatnonzero(np.isin(
+        episode["phase"], resolve_phase_ids(POUR, rb.attrs.get("phase_names"))))[0]
+    still = (held > 0) & before_pour & (speed < 0.01)
+    assert still.sum() >= 3, "the expert never held the source still"
+    residual = residual_torque(state, torque)[:, :7]
+    assert np.abs(residual[still]).max() > 1.0  # the load is visible in the torque
+    assert np.abs(residual[(held == 0) & (speed < 0.01)]).max() < 0.5  # empty, still: ~0
+    estimate = estimate_held_mass(state, torque, arm="left", mode="free_com").mass
+    np.testing.assert_allclose(np.median(estimate[still]), np.median(held[still]), rtol=0.1)
 
 
 def test_segmentation_and_payload_scores_on_a_simulated_demonstration(demo_dataset):

@@ -11,6 +11,7 @@ import pytest
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.sim.collect import ATTRS_KEY, collect_demonstrations
+from diffpour.sim.dataset import make_sim_pouring_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE = (48, 64)
@@ -81,3 +82,11 @@ def test_cli_continues_an_existing_store_in_parallel(store):
     # Already complete: nothing more is collected.
     again = collect_demonstrations(store, n_episodes=2, progress=False)
     assert again["added"] == 0 and again["episodes"] == 2
+
+
+def test_task_dataset_uses_an_existing_store_without_collecting(store):
+    before = ReplayBuffer.open(store).n_episodes
+    ds = make_sim_pouring_dataset(store, SHAPE_META, n_demonstrations=1, horizon=8,
+                                  n_obs_steps=3, n_action_steps=6)
+    assert ReplayBuffer.open(store).n_episodes == before
+    assert len(ds) > 0 and ds[0]["action"].shape == (8, 16)

@@ -17,7 +17,7 @@ from diffpour.common.checkpoint import (
 )
 from diffpour.common.json_logger import JsonLogger
 from diffpour.workspace.base_workspace import capture_rng_state, restore_rng_state
-from diffpour.workspace.config_util import checkpoint_run_dir, select_shape_meta
+from diffpour.workspace.config_util import checkpoint_run_dir, resolve_device, select_shape_meta
 
 TASK_SHAPE_META = {
     "obs": {
@@ -166,6 +166,21 @@ def test_select_shape_meta_restricts_the_task_to_the_variant():
         select_shape_meta(TASK_SHAPE_META, ["camera_0", "camera_0"])
 
 
-def test_checkpoint_run_dir():
-    assert checkpoint_run_dir("runs/a/checkpoints/latest.ckpt") == os.path.join("runs", "a")
-    assert checkpoint_run_dir("elsewhere/model.ckpt") == "elsewhere"
+def test_checkpoint_run_dir(tmp_path):
+    in_run = tmp_path / "runs" / "a" / "checkpoints" / "latest.ckpt"
+    elsewhere = tmp_path / "elsewhere" / "model.ckpt"
+    for path in (in_run, elsewhere):
+        path.parent.mkdir(parents=True)
+        path.write_bytes(b"")
+    assert checkpoint_run_dir(str(in_run)) == os.path.join(tmp_path, "runs", "a")
+    assert checkpoint_run_dir(str(elsewhere)) == str(elsewhere.parent)
+    assert checkpoint_run_dir(str(tmp_path / "missing.ckpt")) == "outputs"
+
+
+def test_device_auto_picks_cuda_only_when_available():
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert resolve_device("auto").type == expected
+    assert resolve_device("cpu").type == "cpu"
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            resolve_device("cuda")

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
 
 from diffpour.common.checkpoint import PAUSE_ENV, load_checkpoint
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
@@ -38,6 +39,7 @@ def deterministic():
 
 
 def _config(dataset_path, *overrides):
+    GlobalHydra.instance().clear()  # in case another test left Hydra initialised
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
         return compose(
             config_name="train_diffusion_unet_hybrid",
@@ -132,3 +134,14 @@ def test_sigkill_during_a_checkpoint_write_resumes_from_the_last_complete_one(
     assert not list(checkpoints.glob(".*.tmp"))
     steps = [step for step, _ in _losses(run_dir)]
     assert steps == list(range(9)), "every step logged exactly once"
+
+
+def test_gradient_accumulation_steps_once_per_group(tmp_path, dataset_path, deterministic):
+    state = _train(dataset_path, tmp_path / "accumulate", "training.num_epochs=2",
+                   "training.gradient_accumulate_every=2", "training.max_grad_norm=0.5")
+    # 3 batches per epoch in groups of 2: two optimizer steps (2 + 1 batches) per epoch,
+    # and the EMA follows every optimizer step.
+    assert state["lr_scheduler"]["last_epoch"] == 4
+    assert state["ema"]["optimization_step"] == 4
+    assert state["counters"]["global_step"] == 6
+    assert all(s["step"].item() == 4 for s in state["optimizer"]["state"].values())

@@ -16,6 +16,8 @@ from diffpour.force.arms import gripper_column
 
 # Empty source container of the simulated workcell [kg] (diffpour.sim.scene.SceneConfig).
 DEFAULT_CONTAINER_MASS = 0.12
+# data/object_state: source position (3), quaternion (4), target position (3), quaternion (4)
+SOURCE_Z = 2
 
 
 def container_mass(attrs: Mapping) -> float:
@@ -101,14 +103,19 @@ def _fill_probe_env():
 
 
 def true_held_mass(episode: Mapping[str, np.ndarray], attrs: Mapping, episode_index: int = 0,
-                   arm: str = "left") -> np.ndarray | None:
+                   arm: str = "left", lift_threshold: float = 0.005) -> np.ndarray | None:
     """Mass [kg] the pouring arm holds at each step: container + grains in it while the
-    gripper is closed, 0 otherwise; None without grain counts and grain mass."""
+    gripper is closed and (where ``data/object_state`` gives the source pose) the container is
+    off the table by more than ``lift_threshold`` [m]; 0 otherwise. None without grain counts
+    and grain mass."""
     if "grains_source" not in episode:
         return None
     mass = grain_mass(episode, attrs, episode_index)
     if mass is None:
         return None
     content = np.asarray(episode["grains_source"], dtype=np.float64) * mass
-    closed = np.asarray(episode["robot_state"])[:, gripper_column(arm)] >= 0.5
-    return np.where(closed, container_mass(attrs) + content, 0.0)
+    held = np.asarray(episode["robot_state"])[:, gripper_column(arm)] >= 0.5
+    if "object_state" in episode:
+        source_z = np.asarray(episode["object_state"], dtype=np.float64)[:, SOURCE_Z]
+        held &= source_z > source_z[0] + lift_threshold
+    return np.where(held, container_mass(attrs) + content, 0.0)

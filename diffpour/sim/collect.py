@@ -135,16 +135,18 @@ def collect_demonstrations(
 
     def handle(result: dict) -> None:
         if result["success"] and summary["added"] < missing:
+            # Seed first, episode second: episode_ends stays the commit point, and a seed
+            # recorded for an episode that never committed is trimmed on the next open.
+            _record(rb, state, result)
             rb.add_episode(result["data"])
             summary["added"] += 1
             bar.update(1)
         elif not result["success"]:
+            _record(rb, state, result)
             summary["failed"] += 1
             modes[result["failure_mode"]] += 1
             bar.set_postfix(failed=summary["failed"])
-        else:
-            return  # a surplus success from a parallel worker: its seed stays untried
-        _record(rb, state, result)
+        # else: a surplus success from a parallel worker; its seed stays untried
 
     attempts = [next(seeds) for _ in range(max_attempts)]
     try:

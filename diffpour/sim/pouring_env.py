@@ -313,12 +313,9 @@ class PouringEnv:
             raise ValueError(f"PouringEnv.step: action shape expected (16,), found {action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError("PouringEnv.step: action contains NaN or Inf")
-        lo = self.model.actuator_ctrlrange[self.arm_act, 0]
-        hi = self.model.actuator_ctrlrange[self.arm_act, 1]
-        limited = self.model.actuator_ctrllimited[self.arm_act].astype(bool)
-        q_target = np.where(limited, np.clip(action[:14], lo, hi), action[:14])
+        # Targets beyond the joint limits are clipped, as the robot's controller would.
         jr = self.model.jnt_range[self.model.actuator_trnid[self.arm_act, 0]]
-        self.data.ctrl[self.arm_act] = np.clip(q_target, jr[:, 0], jr[:, 1])
+        self.data.ctrl[self.arm_act] = np.clip(action[:14], jr[:, 0], jr[:, 1])
         self.gripper_cmd = np.clip(action[14:16], 0.0, 1.0)
         self.data.ctrl[self.grip_act] = self.gripper_cmd * FINGER_TRAVEL
 

@@ -79,8 +79,10 @@ def _add_container(spec: mujoco.MjSpec, name: str, geom: ContainerGeometry, rgba
             mass=part_mass,
             **common,
         )
-    body.add_site(name=f"{name}_mouth", pos=[0.0, 0.0, geom.height], size=[0.004, 0, 0])
-    body.add_site(name=f"{name}_centre", pos=[0.0, 0.0, half_h], size=[0.004, 0, 0])
+    # Reference points for tools; group 3 keeps them out of the camera images.
+    body.add_site(name=f"{name}_mouth", pos=[0.0, 0.0, geom.height], size=[0.004, 0, 0],
+                  group=3)
+    body.add_site(name=f"{name}_centre", pos=[0.0, 0.0, half_h], size=[0.004, 0, 0], group=3)
 
 
 def _add_grains(spec: mujoco.MjSpec, cfg: SceneConfig) -> None:

@@ -46,8 +46,14 @@ def select_shape_meta(task_shape_meta: Mapping, obs_keys: Sequence[str]) -> dict
     }
 
 
-def checkpoint_run_dir(checkpoint: str) -> str:
-    """The run directory of ``<run>/checkpoints/<name>.ckpt`` (else the file's folder)."""
+def checkpoint_run_dir(checkpoint: Any) -> str:
+    """The run directory of ``<run>/checkpoints/<name>.ckpt`` (else the file's folder).
+
+    Without an existing checkpoint file it answers ``outputs``: eval.py then stops with a
+    clear message, which Hydra cannot give while it still sets up its run directory.
+    """
+    if not isinstance(checkpoint, str) or not Path(checkpoint).is_file():
+        return "outputs"
     parent = Path(checkpoint).parent
     return str(parent.parent if parent.name == "checkpoints" else parent)
 

@@ -88,6 +88,9 @@ def check_fits(trained_cfg: DictConfig, cfg: DictConfig, applied: list[str], sou
 
 def evaluate(eval_cfg: DictConfig, overrides: list[str]) -> dict[str, Any]:
     """Run the task's evaluation for ``eval_cfg.checkpoint``; write and return the log."""
+    # Without checkpoint=..., the key still holds the training config's checkpoint settings.
+    if not isinstance(eval_cfg.get("checkpoint"), str):
+        raise ValueError("no checkpoint given: python eval.py checkpoint=PATH")
     checkpoint_path = Path(eval_cfg.checkpoint)
     source = f"checkpoint {checkpoint_path}"
     checkpoint = load_checkpoint(checkpoint_path)

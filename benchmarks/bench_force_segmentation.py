@@ -8,6 +8,7 @@ episodes and how many events were found.
 """
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from omegaconf import OmegaConf
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.force.demo_data import ensure_demo_dataset
 from diffpour.force.evaluation import segmentation_errors
-from diffpour.force.segmentation import EVENT_NAMES, METHODS, SegmentationConfig
+from diffpour.force.segmentation import EVENT_NAMES, SegmentationConfig
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -31,6 +32,8 @@ def main() -> None:
     parser.add_argument("--dataset", default=str(REPO / "data" / "bench_force_sim.zarr"))
     parser.add_argument("--n-episodes", type=int, default=30)
     parser.add_argument("--workers", type=int, default=1, help="collection processes")
+    parser.add_argument("--joints", type=int, nargs="+", default=[7, 6],
+                        help="joints for the single-joint detector (the config's arm)")
     parser.add_argument("--json", default=None, help="also write the figures to this file")
     args = parser.parse_args()
     path, made_by = ensure_demo_dataset(args.dataset, args.n_episodes, source="sim", seed=1000,
@@ -43,10 +46,12 @@ def main() -> None:
     print(f"dataset {path} ({made_by}): {rb.n_episodes} episodes; ground truth idle={idle} "
           f"pour={pour}")
     report = {"dataset": str(path), "n_episodes": rb.n_episodes, "methods": {}}
-    for method in METHODS:
-        errors = segmentation_errors(rb, cfg, method, idle, pour)
-        report["methods"][method] = {}
-        print(f"\n{method}: event-time error [s] over {len(errors)} episodes")
+    variants = [(f"joint {j}", "joint", dataclasses.replace(cfg, joint=j)) for j in args.joints]
+    variants.append(("multi_joint", "multi_joint", cfg))
+    for label, method, variant_cfg in variants:
+        errors = segmentation_errors(rb, variant_cfg, method, idle, pour)
+        report["methods"][label] = {}
+        print(f"\n{label}: event-time error [s] over {len(errors)} episodes")
         print(f"  {'event':14s} {'found':>7s} {'median':>8s} {'p90':>8s} {'max':>8s}")
         for k, name in enumerate(EVENT_NAMES):
             col = errors[:, k]
@@ -57,7 +62,7 @@ def main() -> None:
                 "p90_s": float(np.percentile(ok, 90)) if len(ok) else None,
                 "max_s": float(np.max(ok)) if len(ok) else None,
             }
-            report["methods"][method][name] = stats
+            report["methods"][label][name] = stats
             print(f"  {name:14s} {stats['found']:>3d}/{len(col):<3d} "
                   f"{_fmt(stats['median_s'])} {_fmt(stats['p90_s'])} {_fmt(stats['max_s'])}")
     if args.json:

@@ -4,10 +4,12 @@ defaults:
   - train_diffusion_unet_hybrid
   - _self_
 
-checkpoint: ???   # the checkpoint file (replaces the training config's checkpoint settings)
+checkpoint: null  # one checkpoint file, or
+sweep_dir: null   # a `train.py -m` sweep directory: every run is evaluated, one report
 use_ema: true
 device: auto
-output_dir: ${checkpoint_run_dir:${checkpoint}}/eval_${now:%Y.%m.%d-%H.%M.%S}
+n_trials: null    # simulation rollouts: number of evaluation seeds (task's default when null)
+output_dir: ${eval_base_dir:${checkpoint},${sweep_dir}}/eval_${now:%Y.%m.%d-%H.%M.%S}
 
 hydra:
   run:

@@ -43,15 +43,37 @@ dataset:
   in_memory: true
   torque_representation: raw
 
-# Closed-loop rollouts in the simulator come with the sim env runner; until it is wired in,
-# no rollouts run during training.
+# Closed-loop rollouts in the simulator on fixed evaluation seeds (disjoint from the
+# collection seeds), scored with the thesis's subtasks. A trial ends at success, at its first
+# failure label (its failure mode), or after max_steps control steps.
 env_runner:
-  _target_: diffpour.env_runner.base_runner.NullRunner
+  _target_: diffpour.env_runner.sim_pouring_runner.SimPouringRunner
+  _convert_: all
+  shape_meta: ${shape_meta}
+  n_obs_steps: ${n_obs_steps}
+  n_action_steps: ${n_action_steps}
+  n_latency_steps: ${n_latency_steps}
+  n_trials: 4
+  seed_start: 1000000
+  max_steps: 900
+  n_workers: 2
+  n_videos: 1
+  num_inference_steps: null     # null: the policy's own (policy.num_inference_steps)
+  env_kwargs:                   # PouringEnvConfig fields; cameras render at shape_meta's size
+    terminate_on_failure: true
 
-# eval.py: offline action error on the validation episodes.
+# eval.py: the same rollouts over the thesis's 20 trials, with videos of the first few.
 eval_runner:
-  _target_: diffpour.env_runner.offline_eval.OfflineActionErrorRunner
-  episodes: val
-  window_stride: ${n_action_steps}
-  max_windows: null
-  batch_size: 32
+  _target_: diffpour.env_runner.sim_pouring_runner.SimPouringRunner
+  _convert_: all
+  shape_meta: ${shape_meta}
+  n_obs_steps: ${n_obs_steps}
+  n_action_steps: ${n_action_steps}
+  n_latency_steps: ${n_latency_steps}
+  n_trials: 20
+  seed_start: 1000000
+  max_steps: 900
+  n_workers: 2
+  n_videos: 3
+  num_inference_steps: null
+  env_kwargs: ${task.env_runner.env_kwargs}

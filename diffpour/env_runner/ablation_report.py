@@ -35,16 +35,27 @@ def find_sweep_runs(sweep_dir: str | os.PathLike) -> dict[str, Path]:
     sweep_dir = Path(sweep_dir)
     if not sweep_dir.is_dir():
         raise FileNotFoundError(f"sweep directory {sweep_dir} does not exist")
-    runs = {
-        ckpt.parent.parent.name: ckpt
-        for ckpt in sorted(sweep_dir.glob(f"*/checkpoints/{CHECKPOINT_NAME}"))
-    }
-    if not runs:
+    checkpoints = sorted(sweep_dir.glob(f"*/checkpoints/{CHECKPOINT_NAME}"))
+    if not checkpoints:
         found = sorted(p.name for p in sweep_dir.iterdir())
         raise FileNotFoundError(
             f"no run with checkpoints/{CHECKPOINT_NAME} under {sweep_dir}; found {found}"
         )
-    return runs
+    labels = run_labels([ckpt.parent.parent.name for ckpt in checkpoints])
+    return dict(zip(labels, checkpoints, strict=True))
+
+
+def run_labels(names: Sequence[str], sep: str = "__") -> list[str]:
+    """Run directory names without the overrides every run shares.
+
+    ``+experiment-tiny__obs-single_view`` and ``+experiment-tiny__obs-multi_view`` become
+    ``obs-single_view`` and ``obs-multi_view``: the row says what the sweep varied.
+    """
+    parts = [name.split(sep) for name in names]
+    shared = set.intersection(*(set(p) for p in parts)) if len(parts) > 1 else set()
+    labels = [sep.join(t for t in p if t not in shared) or name for p, name in zip(
+        parts, names, strict=True)]
+    return labels if len(set(labels)) == len(labels) else list(names)
 
 
 def plot_subtask_bars(rows: Mapping[str, Sequence[Mapping]], path: Path) -> None:
@@ -92,3 +103,19 @@ def write_ablation_report(
     }
     paths["json"].write_text(json.dumps(summary, indent=2), encoding="utf-8")
     return paths
+
+
+def write_metrics_table(
+    metrics: Mapping[str, Mapping[str, float]], output_dir: str | os.PathLike
+) -> dict[str, Path]:
+    """Markdown table of every scalar metric, one row per run (any runner, offline too)."""
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    columns = sorted({key for values in metrics.values() for key in values})
+    lines = ["| Run | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 1)]
+    for label, values in metrics.items():
+        cells = [f"{values[c]:.4g}" if c in values else "" for c in columns]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    path = output_dir / "metrics_table.md"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return {"metrics_table": path}

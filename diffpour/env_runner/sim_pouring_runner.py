@@ -91,7 +91,6 @@ class SimPouringRunner(BaseRunner):
         n_videos: int = 2,
         num_inference_steps: int | None = None,
         env_kwargs: dict | None = None,
-        control_hz: float = 10.0,
         show_progress: bool = True,
     ):
         super().__init__(output_dir)
@@ -106,7 +105,10 @@ class SimPouringRunner(BaseRunner):
         self.n_videos = int(n_videos)
         self.num_inference_steps = num_inference_steps
         self.env_kwargs = dict(env_kwargs or {})
-        self.control_hz = float(control_hz)
+        rgb = [spec.shape[1:] for spec in self.specs if spec.type == "rgb"]
+        if rgb:  # render at the size the policy takes, so no frame is resized per step
+            self.env_kwargs.setdefault("image_size", tuple(rgb[0]))
+        self.video_fps = float(self.env_kwargs.get("control_hz", 10.0))
         self.show_progress = show_progress
 
     # -- observation handling -----------------------------------------------------------
@@ -138,15 +140,16 @@ class SimPouringRunner(BaseRunner):
     def _outcome(self, trial: _Trial) -> dict[str, Any]:
         info = trial.last_info
         subtasks = info.get("subtasks", {})
+        if subtasks.get("success", False):
+            failure_mode = "none"
+        else:  # a trial that reached max_steps without a failure label timed out
+            failure_mode = info.get("failure_mode", "none")
+            failure_mode = "timeout" if failure_mode == "none" else failure_mode
         return {
             "trial": trial.index,
             "seed": trial.seed,
             **{name: bool(subtasks.get(name, False)) for name in SUBTASKS},
-            "failure_mode": info.get("failure_mode", "none")
-            if not subtasks.get("success", False)
-            else "none",
-            "timed_out": not subtasks.get("success", False)
-            and info.get("failure_mode", "none") == "none",
+            "failure_mode": failure_mode,
             "steps": trial.steps,
             "inference_latency_s": trial.latencies_s,
             "grains": info.get("grains", {}),
@@ -208,7 +211,7 @@ class SimPouringRunner(BaseRunner):
                             write_video(
                                 video_dir / f"trial_{trial.index:03d}_seed_{trial.seed}.mp4",
                                 trial.frames,
-                                self.control_hz,
+                                self.video_fps,
                             )
                         del active[w]
                         bar.update(1)
@@ -233,7 +236,7 @@ class SimPouringRunner(BaseRunner):
             "metrics": log,
             "trials": results,
         }
-        (out_dir / "eval_log.json").write_text(json.dumps(summary, indent=2))
+        (out_dir / "rollout_log.json").write_text(json.dumps(summary, indent=2))
         table = format_subtask_table({"policy": results})
         (out_dir / "subtask_table.md").write_text(table)
         self.last_summary = summary

@@ -10,6 +10,7 @@ says how many failed and why. Workers are separate processes, each with its own 
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import os
 from collections import Counter
@@ -181,6 +182,7 @@ def _main() -> None:
 
     @hydra.main(version_base=None, config_path="../../conf", config_name="collect")
     def main(cfg: DictConfig) -> None:
+        logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's start-up notes
         env_kwargs = OmegaConf.to_container(cfg.env, resolve=True) if cfg.get("env") else {}
         summary = collect_demonstrations(
             output=hydra.utils.to_absolute_path(cfg.output),

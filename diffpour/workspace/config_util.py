@@ -58,9 +58,17 @@ def checkpoint_run_dir(checkpoint: Any) -> str:
     return str(parent.parent if parent.name == "checkpoints" else parent)
 
 
+def eval_base_dir(checkpoint: Any, sweep_dir: Any) -> str:
+    """Where eval.py writes: the sweep directory when one is given, else the checkpoint's run."""
+    if isinstance(sweep_dir, str) and Path(sweep_dir).is_dir():
+        return sweep_dir
+    return checkpoint_run_dir(checkpoint)
+
+
 def register_resolvers() -> None:
     """Make the resolvers of the configs available to OmegaConf (idempotent)."""
     OmegaConf.register_new_resolver("checkpoint_run_dir", checkpoint_run_dir, replace=True)
+    OmegaConf.register_new_resolver("eval_base_dir", eval_base_dir, replace=True)
 
 
 def apply_obs_variant(cfg: DictConfig) -> DictConfig:

@@ -14,9 +14,14 @@ from typing import Any
 
 import torch
 from hydra.core.override_parser.overrides_parser import OverridesParser
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from diffpour.common.checkpoint import load_checkpoint
+from diffpour.env_runner.ablation_report import (
+    find_sweep_runs,
+    write_ablation_report,
+    write_metrics_table,
+)
 from diffpour.workspace.base_workspace import config_from_checkpoint
 from diffpour.workspace.config_util import apply_obs_variant, instantiate, resolve_device
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import load_policy
@@ -24,7 +29,7 @@ from diffpour.workspace.train_diffusion_unet_hybrid_workspace import load_policy
 EVAL_LOG = "eval_log.json"
 EVAL_CONFIG = "eval_config.yaml"
 # Keys of conf/eval.yaml itself; every other override changes the checkpoint's config.
-EVAL_KEYS = frozenset({"checkpoint", "output_dir", "use_ema", "device"})
+EVAL_KEYS = frozenset({"checkpoint", "sweep_dir", "output_dir", "use_ema", "device", "n_trials"})
 SWAPPABLE_GROUPS = ("task", "obs")
 
 
@@ -106,7 +111,15 @@ def evaluate(eval_cfg: DictConfig, overrides: list[str]) -> dict[str, Any]:
     device = resolve_device(eval_cfg.device)
     policy = load_policy(checkpoint, cfg, use_ema=eval_cfg.use_ema, source=source).to(device)
     runner_cfg = cfg.task.get("eval_runner") or cfg.task.env_runner
-    runner = instantiate(runner_cfg, output_dir=str(output_dir))
+    runner_kwargs = {"output_dir": str(output_dir)}
+    if eval_cfg.get("n_trials") is not None:
+        if "n_trials" not in runner_cfg:
+            raise ValueError(
+                f"n_trials={eval_cfg.n_trials} applies to simulation rollouts, but {source} "
+                f"(task {cfg.task.name}) evaluates with {runner_cfg._target_}"
+            )
+        runner_kwargs["n_trials"] = int(eval_cfg.n_trials)
+    runner = instantiate(runner_cfg, **runner_kwargs)
     torch.manual_seed(int(cfg.training.seed))
     metrics = runner.run(policy)
 
@@ -122,7 +135,32 @@ def evaluate(eval_cfg: DictConfig, overrides: list[str]) -> dict[str, Any]:
         "runner": runner_cfg._target_,
         "metrics": metrics,
     }
+    # Rollout runners keep per-trial outcomes (subtasks, failure mode, seed, latency).
+    log.update(getattr(runner, "last_summary", None) or {})
     tmp = output_dir / (EVAL_LOG + ".tmp")
     tmp.write_text(json.dumps(log, indent=2), encoding="utf-8")
     os.replace(tmp, output_dir / EVAL_LOG)
     return log
+
+
+def evaluate_sweep(eval_cfg: DictConfig, overrides: list[str]) -> dict[str, Any]:
+    """Evaluate every run of a ``train.py -m`` sweep and write one combined report.
+
+    Each run is evaluated into ``<run>/<output_dir name>``; the report (Table 5.2 layout
+    with one row per run, failure modes, a bar chart) goes to ``eval_cfg.output_dir``.
+    """
+    runs = find_sweep_runs(eval_cfg.sweep_dir)
+    report_dir = Path(eval_cfg.output_dir)
+    logs, trials = {}, {}
+    for label, checkpoint in runs.items():
+        run_cfg = eval_cfg.copy()
+        with open_dict(run_cfg):
+            run_cfg.checkpoint = str(checkpoint)
+            run_cfg.output_dir = str(checkpoint.parent.parent / report_dir.name)
+        logs[label] = evaluate(run_cfg, overrides)
+        if "trials" in logs[label]:
+            trials[label] = logs[label]["trials"]
+    paths = write_metrics_table({label: log["metrics"] for label, log in logs.items()}, report_dir)
+    if trials:
+        paths.update(write_ablation_report(trials, report_dir))
+    return {"runs": logs, "report": {name: str(path) for name, path in paths.items()}}

@@ -1,0 +1,101 @@
+"""Evaluation in the simulator: rollouts of a trained checkpoint and the ablation report.
+
+The checkpoints are trained on a small store in the kuka_pouring schema at the simulator's
+camera size (the observation keys and shapes are the same), so the rollouts exercise the
+real MuJoCo task while training stays seconds long.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+
+from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+VARIANTS = ("single_view", "multi_view", "multi_view_torque")
+SIM_EVAL = ["task=sim_pouring", "task.image_shape=[3,48,64]", "task.eval_runner.max_steps=24",
+            "task.eval_runner.n_videos=2"]
+
+
+def _run(script, *args, timeout=300):
+    proc = subprocess.run(
+        [sys.executable, script, *args], cwd=REPO, capture_output=True, text=True,
+        timeout=timeout, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout + proc.stderr
+
+
+@pytest.fixture(scope="module")
+def sweep_dir(tmp_path_factory):
+    data = write_synthetic_pouring_dataset(
+        tmp_path_factory.mktemp("data") / "pouring.zarr", n_episodes=3, episode_length=20,
+        image_shape=(48, 64), seed=3,
+    )
+    sweep = tmp_path_factory.mktemp("sweep")
+    _run("train.py", "-m", "obs=" + ",".join(VARIANTS), "+experiment=tiny",
+         f"task.dataset_path={data}", f"hydra.sweep.dir={sweep}", "training.num_epochs=1")
+    return sweep
+
+
+def _checkpoint(sweep, variant):
+    (run,) = [p for p in sweep.iterdir() if f"obs-{variant}__" in p.name + "__"]
+    return run / "checkpoints" / "latest.ckpt"
+
+
+def test_eval_rolls_out_a_checkpoint_and_writes_log_table_and_videos(sweep_dir, tmp_path):
+    out = tmp_path / "eval"
+    stdout = _run("eval.py", f"checkpoint={_checkpoint(sweep_dir, 'multi_view_torque')}",
+                  f"output_dir={out}", "n_trials=2", *SIM_EVAL)
+    log = json.loads((out / "eval_log.json").read_text())
+    assert log["n_trials"] == 2 and len(log["trials"]) == 2
+    seeds = [t["seed"] for t in log["trials"]]
+    assert len(set(seeds)) == 2 and min(seeds) >= 1_000_000  # evaluation seeds, not training
+    for trial in log["trials"]:
+        assert {"right_grasp", "left_grasp", "start_pouring", "success"} <= set(trial)
+        assert isinstance(trial["failure_mode"], str)
+        assert 0 < trial["steps"] <= 24
+        # One inference per executed chunk of n_action_steps (6) control steps.
+        assert len(trial["inference_latency_s"]) == -(-trial["steps"] // 6)
+        assert all(latency > 0 for latency in trial["inference_latency_s"])
+    table = (out / "subtask_table.md").read_text()
+    assert "Right Grasp (Empty)" in table and "| 2 |" in table
+    assert "Right Grasp (Empty)" in stdout
+    videos = sorted((out / "videos").glob("*.mp4"))
+    assert len(videos) == 2
+    capture = cv2.VideoCapture(str(videos[0]))
+    ok, frame = capture.read()
+    assert ok and frame.shape[:2] == (48, 3 * 64)  # three camera views side by side
+
+
+def test_n_trials_is_refused_for_an_offline_task(sweep_dir, tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "eval.py", f"checkpoint={_checkpoint(sweep_dir, 'single_view')}",
+         f"output_dir={tmp_path}", "n_trials=3"],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode != 0
+    assert "n_trials=3 applies to simulation rollouts" in proc.stderr
+
+
+def test_sweep_evaluation_writes_one_row_per_variant(sweep_dir):
+    _run("eval.py", f"sweep_dir={sweep_dir}", "n_trials=1", "task.eval_runner.n_videos=0",
+         *SIM_EVAL[:3])
+    (report_dir,) = [p for p in sweep_dir.iterdir() if p.name.startswith("eval_")]
+    table = (report_dir / "ablation_table.md").read_text()
+    rows = [line for line in table.splitlines() if line.startswith("| obs-")]
+    assert len(rows) == 2 * len(VARIANTS)  # subtask rows and failure-mode rows
+    for variant in VARIANTS:
+        assert any(row.startswith(f"| obs-{variant}") for row in rows)
+    summary = json.loads((report_dir / "ablation.json").read_text())
+    assert all(entry["n_trials"] == 1 for entry in summary.values())
+    assert (report_dir / "ablation_subtasks.png").stat().st_size > 1000
+    # Each run keeps its own evaluation next to its checkpoints.
+    for variant in VARIANTS:
+        run = _checkpoint(sweep_dir, variant).parent.parent
+        assert (run / report_dir.name / "eval_log.json").is_file()

@@ -5,7 +5,6 @@ PYTHON3 ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.diffpour-installed
-QUICKSTART_DATA := data/quickstart_pouring.zarr
 
 .PHONY: venv test quickstart
 
@@ -27,9 +26,6 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest
 
-$(QUICKSTART_DATA): | $(STAMP)
-	$(PY) -c "from diffpour.dataset.synthetic import write_synthetic_pouring_dataset as w; \
-	w('$(QUICKSTART_DATA)', n_episodes=8, episode_length=60, image_shape=(96, 128))"
-
-quickstart: $(STAMP) $(QUICKSTART_DATA)
+# Collects the simulated demonstrations on first use, trains, evaluates in the simulator.
+quickstart: $(STAMP)
 	$(PY) train.py +experiment=quickstart

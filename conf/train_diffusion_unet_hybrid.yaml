@@ -4,6 +4,7 @@
 defaults:
   - task: kuka_pouring
   - obs: multi_view_torque
+  - noise_scheduler: ddpm
   - rgb_model: resnet18
   - _self_
 
@@ -26,15 +27,6 @@ crop_shape: [216, 288]
 policy:
   _target_: diffpour.policy.diffusion_unet_hybrid_image_policy.DiffusionUnetHybridImagePolicy
   shape_meta: ${shape_meta}
-  noise_scheduler:
-    _target_: diffusers.DDPMScheduler
-    num_train_timesteps: 100
-    beta_start: 0.0001
-    beta_end: 0.02
-    beta_schedule: squaredcos_cap_v2
-    variance_type: fixed_small
-    clip_sample: true
-    prediction_type: epsilon
   obs_encoder:
     _target_: diffpour.model.vision.multi_image_obs_encoder.MultiImageObsEncoder
     shape_meta: ${shape_meta}

@@ -15,6 +15,7 @@ import cv2
 import pytest
 
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+from diffpour.sim.subtasks import FAILURES
 
 REPO = Path(__file__).resolve().parents[1]
 VARIANTS = ("single_view", "multi_view", "multi_view_torque")
@@ -58,7 +59,7 @@ def test_eval_rolls_out_a_checkpoint_and_writes_log_table_and_videos(sweep_dir, 
     assert len(set(seeds)) == 2 and min(seeds) >= 1_000_000  # evaluation seeds, not training
     for trial in log["trials"]:
         assert {"right_grasp", "left_grasp", "start_pouring", "success"} <= set(trial)
-        assert isinstance(trial["failure_mode"], str)
+        assert trial["failure_mode"] in {"none", "timeout", *FAILURES}
         assert 0 < trial["steps"] <= 24
         # One inference per executed chunk of n_action_steps (6) control steps.
         assert len(trial["inference_latency_s"]) == -(-trial["steps"] // 6)
@@ -84,8 +85,9 @@ def test_n_trials_is_refused_for_an_offline_task(sweep_dir, tmp_path):
 
 
 def test_sweep_evaluation_writes_one_row_per_variant(sweep_dir):
+    # Sampling with DDIM in a few steps: the sampler is swapped at evaluation time.
     _run("eval.py", f"sweep_dir={sweep_dir}", "n_trials=1", "task.eval_runner.n_videos=0",
-         *SIM_EVAL[:3])
+         "noise_scheduler=ddim", "policy.num_inference_steps=3", *SIM_EVAL[:3])
     (report_dir,) = [p for p in sweep_dir.iterdir() if p.name.startswith("eval_")]
     table = (report_dir / "ablation_table.md").read_text()
     rows = [line for line in table.splitlines() if line.startswith("| obs-")]
@@ -99,3 +101,5 @@ def test_sweep_evaluation_writes_one_row_per_variant(sweep_dir):
     for variant in VARIANTS:
         run = _checkpoint(sweep_dir, variant).parent.parent
         assert (run / report_dir.name / "eval_log.json").is_file()
+        config = (run / report_dir.name / "eval_config.yaml").read_text()
+        assert "diffusers.DDIMScheduler" in config and "num_inference_steps: 3" in config

@@ -1,15 +1,32 @@
 # @package _global_
-# The README's main job: the CPU-sized preset on the dataset the quickstart prepares.
+# The README's main job, sized for a 2-core CPU: collect a few simulated demonstrations
+# (first run only), train the force-integrated multi-view policy with the CPU-sized preset,
+# then roll it out in the simulator and print the subtask table (thesis Table 5.2 layout).
 defaults:
   - cpu_small
+  - override /task: sim_pouring
+  - override /obs: multi_view_torque
+  - override /noise_scheduler: ddim
 
 exp_name: quickstart
 
 task:
-  dataset_path: data/quickstart_pouring.zarr
+  dataset_path: data/quickstart_sim_pouring.zarr
+  dataset:
+    n_demonstrations: 16
+  env_runner:
+    n_trials: 4
+    n_videos: 1
+    max_steps: 600
+
+policy:
+  num_inference_steps: 10   # DDIM over the thesis's 100-step schedule
 
 training:
-  num_epochs: 5
+  num_epochs: 3
+  max_train_steps: 120      # batches per epoch: minutes, not hours, on a CPU
+  lr_warmup_steps: 20
   val_every: 1
-  sample_every: 5
+  sample_every: 3
+  rollout_every: 3          # the final epoch ends with the simulated evaluation
   checkpoint_every: 1

@@ -240,5 +240,6 @@ class SimPouringRunner(BaseRunner):
         table = format_subtask_table({"policy": results})
         (out_dir / "subtask_table.md").write_text(table)
         self.last_summary = summary
-        self.last_table = table
+        if self.show_progress:
+            tqdm.tqdm.write(f"Subtask success over {len(results)} simulated trials:\n{table}")
         return log

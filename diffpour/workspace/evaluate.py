@@ -30,7 +30,8 @@ EVAL_LOG = "eval_log.json"
 EVAL_CONFIG = "eval_config.yaml"
 # Keys of conf/eval.yaml itself; every other override changes the checkpoint's config.
 EVAL_KEYS = frozenset({"checkpoint", "sweep_dir", "output_dir", "use_ema", "device", "n_trials"})
-SWAPPABLE_GROUPS = ("task", "obs")
+# Config groups an eval override may swap, and the config node each one fills.
+SWAPPABLE_GROUPS = {"task": "task", "obs": "obs", "noise_scheduler": "policy.noise_scheduler"}
 
 
 def apply_overrides(train_cfg: DictConfig, composed: DictConfig, overrides: list[str]) -> list[str]:
@@ -56,8 +57,9 @@ def apply_overrides(train_cfg: DictConfig, composed: DictConfig, overrides: list
         if override.is_delete():
             OmegaConf.update(train_cfg, key, None, force_add=True)
         elif key in SWAPPABLE_GROUPS:
-            node = OmegaConf.to_container(composed[key], resolve=False)
-            OmegaConf.update(train_cfg, key, node, merge=False, force_add=True)
+            node_key = SWAPPABLE_GROUPS[key]
+            node = OmegaConf.to_container(OmegaConf.select(composed, node_key), resolve=False)
+            OmegaConf.update(train_cfg, node_key, node, merge=False, force_add=True)
         else:
             value = OmegaConf.select(composed, key)
             if isinstance(value, DictConfig):

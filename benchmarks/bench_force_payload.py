@@ -54,7 +54,7 @@ def main() -> None:
         scores = [s for s in scores if s is not None]
         name = f"{mode}{'+velocity' if compensate else ''}"
         print(f"\nmode {name}, window {args.window}: {len(scores)} episodes with ground truth; "
-              "mean relative error over the pour (mean over episodes, [min, max])")
+              "relative error over the pour: mean over episodes, median, [min, max]")
         report["modes"][name] = {}
         for key, label in ROWS:
             values = np.array([getattr(s, key) for s in scores], dtype=float)
@@ -62,10 +62,11 @@ def main() -> None:
             if not len(values):
                 continue
             report["modes"][name][key] = {"mean": float(values.mean()),
+                                          "median": float(np.median(values)),
                                           "min": float(values.min()),
                                           "max": float(values.max()), "n": int(len(values))}
-            print(f"  {label:52s} {100 * values.mean():6.1f} %  "
-                  f"[{100 * values.min():.1f}, {100 * values.max():.1f}]")
+            print(f"  {label:52s} {100 * values.mean():6.1f} %  {100 * np.median(values):6.1f} %"
+                  f"  [{100 * values.min():.1f}, {100 * values.max():.1f}]")
         report["modes"][name]["episodes"] = [asdict(s) for s in scores]
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))

@@ -1,3 +1,9 @@
 """diffpour: force- and vision-guided diffusion policies for dual-arm pouring."""
 
+import os
+
+# MuJoCo picks its OpenGL backend when it is first imported, and any diffpour module may be
+# the first to import it: headless EGL unless the user chose a backend.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 __version__ = "0.1.0"

@@ -195,7 +195,7 @@ class ScriptedExpert:
 
     # -- task geometry -------------------------------------------------------------------
     def _container_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        return self.env._pose(name)
+        return self.env.container_pose(name)
 
     def _grasp_pose(self, arm: str, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(TCP position, rotation, approach axis) for a side grasp of a standing container.

@@ -345,12 +345,13 @@ class PouringEnv:
         self.phase = int(phase)
 
     # -- state readout -------------------------------------------------------------------
-    def _pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+    def container_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """World (position of the bottom centre, rotation matrix) of "source" or "target"."""
         b = self.body[name]
         return self.data.xpos[b].copy(), self.data.xmat[b].reshape(3, 3).copy()
 
     def _source_tilt(self) -> float:
-        _, rot = self._pose("source")
+        _, rot = self.container_pose("source")
         return float(math.acos(np.clip(rot[2, 2], -1.0, 1.0)))
 
     def grain_positions(self) -> np.ndarray:
@@ -361,8 +362,8 @@ class PouringEnv:
         dofs = self.grain_dof[: self.n_active]
         vel = self.data.qvel[dofs[:, None] + np.arange(3)[None, :]]
         scfg = self.config.scene
-        return count_grains(pts, np.linalg.norm(vel, axis=1), self._pose("source"),
-                            self._pose("target"), scfg.source, scfg.target)
+        return count_grains(pts, np.linalg.norm(vel, axis=1), self.container_pose("source"),
+                            self.container_pose("target"), scfg.source, scfg.target)
 
     def _container_force(self) -> float:
         """Total normal force between the two containers now [N]."""
@@ -411,8 +412,8 @@ class PouringEnv:
     def _scene_state(self, tilt_rate: float) -> SceneState:
         counts, _ = self.grain_counts()
         contacts = self._contacts()
-        src_pos, src_rot = self._pose("source")
-        tgt_pos, tgt_rot = self._pose("target")
+        src_pos, src_rot = self.container_pose("source")
+        tgt_pos, tgt_rot = self.container_pose("target")
         scfg = self.config.scene
         return SceneState(
             time=float(self.data.time),

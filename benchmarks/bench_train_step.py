@@ -53,7 +53,7 @@ def measure(
     with tempfile.TemporaryDirectory() as tmp:
         data = write_synthetic_pouring_dataset(Path(tmp) / "bench.zarr", n_episodes=2,
                                                episode_length=40, seed=0)
-        overrides = [f"+experiment={preset}", "obs=multi_view_torque",
+        overrides = ["task=kuka_pouring", f"+experiment={preset}", "obs=multi_view_torque",
                      f"task.dataset_path={data}", "logging.mode=disabled",
                      "training.device=cpu"]
         if batch_size:

@@ -2,7 +2,7 @@
 # Defaults follow the thesis (Appendix A) plus the official real-robot extras:
 # 216x288 random crop (centre crop at evaluation), GroupNorm ResNet, EMA, AdamW betas.
 defaults:
-  - task: kuka_pouring
+  - task: sim_pouring
   - obs: multi_view_torque
   - noise_scheduler: ddpm
   - rgb_model: resnet18

@@ -39,7 +39,7 @@ def sweep_dir(tmp_path_factory):
         image_shape=(48, 64), seed=3,
     )
     sweep = tmp_path_factory.mktemp("sweep")
-    _run("train.py", "-m", "obs=" + ",".join(VARIANTS), "+experiment=tiny",
+    _run("train.py", "-m", "obs=" + ",".join(VARIANTS), "task=kuka_pouring", "+experiment=tiny",
          f"task.dataset_path={data}", f"hydra.sweep.dir={sweep}", "training.num_epochs=1")
     return sweep
 

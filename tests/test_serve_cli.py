@@ -39,7 +39,8 @@ def checkpoint(tmp_path_factory):
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
         cfg = compose(
             "train_diffusion_unet_hybrid",
-            overrides=["+experiment=tiny", "obs=single_view", f"task.dataset_path={store}",
+            overrides=["task=kuka_pouring", "+experiment=tiny", "obs=single_view",
+                       f"task.dataset_path={store}",
                        "task.dataset.val_ratio=0.0", "policy.num_inference_steps=3"],
         )
     apply_obs_variant(cfg)

@@ -40,7 +40,8 @@ def served(tmp_path_factory):
         cfg = compose(
             "train_diffusion_unet_hybrid",
             overrides=[
-                "+experiment=tiny", "obs=multi_view_torque", f"task.dataset_path={store}",
+                "task=kuka_pouring", "+experiment=tiny", "obs=multi_view_torque",
+                f"task.dataset_path={store}",
                 f"task.image_shape=[3,{IMAGE_HW[0]},{IMAGE_HW[1]}]", "crop_shape=[20,28]",
                 "task.dataset.val_ratio=0.0", "policy.num_inference_steps=4",
             ],

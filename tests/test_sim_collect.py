@@ -90,3 +90,13 @@ def test_task_dataset_uses_an_existing_store_without_collecting(store):
                                   n_obs_steps=3, n_action_steps=6)
     assert ReplayBuffer.open(store).n_episodes == before
     assert len(ds) > 0 and ds[0]["action"].shape == (8, 16)
+
+
+def test_collection_refuses_to_append_to_a_store_it_did_not_collect(tmp_path):
+    from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+
+    recorded = write_synthetic_pouring_dataset(tmp_path / "recorded.zarr", n_episodes=2,
+                                               episode_length=12, image_shape=(24, 32))
+    with pytest.raises(ValueError, match="did not collect"):
+        collect_demonstrations(recorded, n_episodes=3, render_size=(24, 32), progress=False)
+    assert ReplayBuffer.open(recorded).n_episodes == 2  # nothing was added

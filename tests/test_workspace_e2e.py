@@ -39,7 +39,7 @@ def _run(script, *args, timeout=240):
 
 def _sweep(dataset_path, sweep_dir, *extra):
     return _run(
-        "train.py", "-m", "obs=" + ",".join(VARIANTS), "+experiment=tiny",
+        "train.py", "-m", "obs=" + ",".join(VARIANTS), "task=kuka_pouring", "+experiment=tiny",
         f"task.dataset_path={dataset_path}", f"hydra.sweep.dir={sweep_dir}",
         "logging.mode=offline", "training.num_epochs=2", *extra,
     )
@@ -171,7 +171,8 @@ def test_dataset_that_does_not_fit_the_variant_stops_before_training(tmp_path, o
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
         cfg = compose(
             config_name="train_diffusion_unet_hybrid",
-            overrides=["+experiment=tiny", "obs=multi_view", f"task.dataset_path={single_camera}",
+            overrides=["task=kuka_pouring", "+experiment=tiny", "obs=multi_view",
+                       f"task.dataset_path={single_camera}",
                        "logging.mode=disabled"],
         )
     workspace = TrainDiffusionUnetHybridWorkspace(cfg, output_dir=tmp_path / "run")

@@ -44,7 +44,7 @@ def _config(dataset_path, *overrides):
         return compose(
             config_name="train_diffusion_unet_hybrid",
             overrides=[
-                "+experiment=tiny",
+                "task=kuka_pouring", "+experiment=tiny",
                 f"task.dataset_path={dataset_path}",
                 "logging.mode=disabled",
                 "training.deterministic=true",
@@ -89,7 +89,8 @@ def test_split_run_ends_where_the_straight_run_ends(tmp_path, dataset_path, dete
 
 def _start_training(dataset_path, run_dir, env):
     cmd = [
-        sys.executable, "train.py", "+experiment=tiny", f"task.dataset_path={dataset_path}",
+        sys.executable, "train.py", "task=kuka_pouring", "+experiment=tiny",
+        f"task.dataset_path={dataset_path}",
         f"hydra.run.dir={run_dir}", "logging.mode=disabled", "training.num_epochs=3",
     ]
     return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,

@@ -37,7 +37,7 @@ dataset:
   val_ratio: 0.1
   max_train_episodes: null
   in_memory: true
-  torque_representation: raw
+  torque_representation: ${obs.torque_representation}
 
 # Real data has no simulator: nothing to roll out during training.
 env_runner:

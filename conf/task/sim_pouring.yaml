@@ -41,7 +41,7 @@ dataset:
   val_ratio: 0.1
   max_train_episodes: null
   in_memory: true
-  torque_representation: raw
+  torque_representation: ${obs.torque_representation}
 
 # Closed-loop rollouts in the simulator on fixed evaluation seeds (disjoint from the
 # collection seeds), scored with the thesis's subtasks. A trial ends at success, at its first
@@ -53,6 +53,7 @@ env_runner:
   n_obs_steps: ${n_obs_steps}
   n_action_steps: ${n_action_steps}
   n_latency_steps: ${n_latency_steps}
+  torque_representation: ${obs.torque_representation}
   n_trials: 4
   seed_start: 1000000
   max_steps: 900
@@ -70,6 +71,7 @@ eval_runner:
   n_obs_steps: ${n_obs_steps}
   n_action_steps: ${n_action_steps}
   n_latency_steps: ${n_latency_steps}
+  torque_representation: ${obs.torque_representation}
   n_trials: 20
   seed_start: 1000000
   max_steps: 900

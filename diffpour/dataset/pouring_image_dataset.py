@@ -15,9 +15,9 @@ from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.common.sampler import SequenceSampler, downsample_mask, get_val_mask
 from diffpour.dataset.base_dataset import BaseImageDataset
 from diffpour.dataset.shape_meta import check_finite, parse_shape_meta, validate_against_shape_meta
+from diffpour.force.gravity import TORQUE_REPRESENTATIONS, torque_observation
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
 
-TORQUE_REPRESENTATIONS = ("raw", "residual")
 RGB_DTYPES = ("float32", "uint8")
 _INV_255 = np.float32(1.0 / 255.0)
 
@@ -87,8 +87,8 @@ class PouringImageDataset(BaseImageDataset):
         super().__init__()
         if torque_representation not in TORQUE_REPRESENTATIONS:
             raise ValueError(
-                f"torque_representation must be one of {TORQUE_REPRESENTATIONS}, found "
-                f"{torque_representation!r}"
+                f"dataset {dataset_path}: torque_representation must be one of "
+                f"{TORQUE_REPRESENTATIONS}, found {torque_representation!r}"
             )
         if rgb_dtype not in RGB_DTYPES:
             raise ValueError(f"rgb_dtype must be one of {RGB_DTYPES}, found {rgb_dtype!r}")
@@ -129,12 +129,12 @@ class PouringImageDataset(BaseImageDataset):
         check_finite(self.replay_buffer, list(self._low_dim), self.dataset_path, self._low_dim)
         if residual:
             # tau_raw - tau_grav(q): what the held load and contacts add to the torque.
-            from diffpour.force.gravity import residual_torque
-
             state = self._low_dim.get("robot_state")
             if state is None:
                 state = np.asarray(self.replay_buffer["robot_state"][:])
-            self._low_dim["joint_torque"] = residual_torque(state, self._low_dim["joint_torque"])
+            self._low_dim["joint_torque"] = torque_observation(
+                state, self._low_dim["joint_torque"], "residual"
+            )
 
         n_episodes = self.replay_buffer.n_episodes
         if n_episodes == 0:

@@ -33,6 +33,7 @@ from diffpour.env_runner.subtask_report import (
     format_subtask_table,
     subtask_counts,
 )
+from diffpour.force.gravity import torque_observation
 
 VIDEO_KEYS = ("camera_0", "camera_1", "camera_2")
 
@@ -91,6 +92,7 @@ class SimPouringRunner(BaseRunner):
         n_videos: int = 2,
         num_inference_steps: int | None = None,
         env_kwargs: dict | None = None,
+        torque_representation: str = "raw",
         show_progress: bool = True,
     ):
         super().__init__(output_dir)
@@ -110,6 +112,8 @@ class SimPouringRunner(BaseRunner):
             self.env_kwargs.setdefault("image_size", tuple(rgb[0]))
         self.video_fps = float(self.env_kwargs.get("control_hz", 10.0))
         self.show_progress = show_progress
+        torque_observation(np.zeros(16), np.zeros(14), torque_representation)  # validates it
+        self.torque_representation = torque_representation
 
     # -- observation handling -----------------------------------------------------------
     def _policy_obs(self, trials: list[_Trial], device: torch.device) -> dict[str, torch.Tensor]:
@@ -128,10 +132,18 @@ class SimPouringRunner(BaseRunner):
             obs[spec.key] = torch.stack(per_trial).to(device)
         return obs
 
+    def _observe(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """The observation as the policy was trained on it (raw or residual torque)."""
+        if self.torque_representation == "raw":
+            return obs
+        torque = torque_observation(obs["robot_state"], obs["joint_torque"],
+                                    self.torque_representation)
+        return {**obs, "joint_torque": torque}
+
     def _start(self, pool: EnvWorkerPool, assignments: dict[int, _Trial]) -> None:
         first = pool.reset({w: t.seed for w, t in assignments.items()})
         for w, trial in assignments.items():
-            obs = first[w]
+            obs = self._observe(first[w])
             trial.history.extend([obs] * self.n_obs_steps)
             trial.last_target = np.asarray(obs["robot_state"], dtype=np.float32).copy()
             if trial.record:
@@ -201,7 +213,7 @@ class SimPouringRunner(BaseRunner):
                 for w, report in reports.items():
                     trial = active[w]
                     trial.steps += len(report.observations)
-                    trial.history.extend(report.observations)
+                    trial.history.extend(self._observe(o) for o in report.observations)
                     trial.frames.extend(report.frames)
                     if report.infos:
                         trial.last_info = report.infos[-1]

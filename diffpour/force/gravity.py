@@ -276,3 +276,27 @@ def residual_torque(robot_state: np.ndarray, joint_torque: np.ndarray,
     else:
         expected = model.gravity_torque(state)
     return (torque.astype(np.float64) - expected).astype(dtype)
+
+
+TORQUE_REPRESENTATIONS = ("raw", "residual")
+
+
+def torque_observation(robot_state: np.ndarray, joint_torque: np.ndarray,
+                       representation: str) -> np.ndarray:
+    """The torque a policy observes: ``raw`` as measured, or ``residual`` (τ − τ_grav(q)).
+
+    Takes one step ((16,), (14,)) or many ((T, 16), (T, 14)). The dataset, the simulated
+    rollouts and the policy server all go through here, so a policy sees the same
+    representation in training and at run time.
+    """
+    if representation not in TORQUE_REPRESENTATIONS:
+        raise ValueError(
+            f"torque_representation must be one of {TORQUE_REPRESENTATIONS}, "
+            f"found {representation!r}"
+        )
+    if representation == "raw":
+        return np.asarray(joint_torque)
+    single = np.ndim(joint_torque) == 1
+    state = np.atleast_2d(robot_state)
+    residual = residual_torque(state, np.atleast_2d(joint_torque))
+    return residual[0] if single else residual

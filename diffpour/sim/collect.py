@@ -129,6 +129,13 @@ def collect_demonstrations(
     if missing == 0:
         summary["episodes"] = rb.n_episodes
         return summary
+    if rb.n_episodes > 0 and ATTRS_KEY not in rb.attrs:
+        # Never mix simulated demonstrations into a store someone else recorded.
+        raise ValueError(
+            f"collect: {output} holds {rb.n_episodes} episodes that the simulator did not "
+            f"collect (no '{ATTRS_KEY}' attribute); it needs {n_episodes}. For recorded data "
+            "use task=kuka_pouring, or give the simulated task a new dataset_path."
+        )
     max_attempts = max_attempts or 3 * missing + 10
     seeds = _seeds(seed_offset, set(state["tried"]))
     modes: Counter = Counter()

@@ -83,6 +83,9 @@ def check_fits(trained_cfg: DictConfig, cfg: DictConfig, applied: list[str], sou
     apply_obs_variant(cfg)
     trained = _shape_summary(trained_cfg.shape_meta)
     requested = _shape_summary(cfg.shape_meta)
+    # Same shapes but another torque representation would feed the policy foreign inputs.
+    trained["torque_representation"] = trained_cfg.obs.get("torque_representation", "raw")
+    requested["torque_representation"] = cfg.obs.get("torque_representation", "raw")
     if trained != requested:
         raise ValueError(
             f"{source} was trained with obs={trained_cfg.obs.name} on task "

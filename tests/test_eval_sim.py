@@ -103,3 +103,25 @@ def test_sweep_evaluation_writes_one_row_per_variant(sweep_dir):
         assert (run / report_dir.name / "eval_log.json").is_file()
         config = (run / report_dir.name / "eval_config.yaml").read_text()
         assert "diffusers.DDIMScheduler" in config and "num_inference_steps: 3" in config
+
+
+def test_rollouts_feed_residual_torque_to_a_policy_trained_on_it(tmp_path):
+    import numpy as np
+
+    from diffpour.env_runner.sim_pouring_runner import SimPouringRunner
+    from diffpour.sim.pouring_env import PouringEnv
+
+    env = PouringEnv(image_size=(24, 32))
+    obs = env.reset(seed=5)
+    env.close()
+    shape_meta = {"obs": {"robot_state": {"shape": [16]}, "joint_torque": {"shape": [14]}},
+                  "action": {"shape": [16]}}
+    runner = SimPouringRunner(tmp_path, shape_meta, n_obs_steps=2, n_action_steps=2,
+                              torque_representation="residual")
+    seen = runner._observe(obs)
+    # At rest the raw torque is mostly the arms' own weight; the residual removes it.
+    assert np.abs(obs["joint_torque"]).max() > 10.0
+    assert np.abs(seen["joint_torque"]).max() < 0.5
+    assert np.array_equal(seen["robot_state"], obs["robot_state"])
+    with pytest.raises(ValueError, match="torque_representation"):
+        SimPouringRunner(tmp_path, shape_meta, 2, 2, torque_representation="filtered")

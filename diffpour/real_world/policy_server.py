@@ -49,6 +49,7 @@ import torch
 
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
 from diffpour.dataset.shape_meta import ObsSpec, parse_shape_meta
+from diffpour.force.gravity import torque_observation
 from diffpour.real_world import wire
 
 log = logging.getLogger(__name__)
@@ -303,6 +304,7 @@ class LoadedPolicy:
     shape_meta: dict
     control_hz: float | None
     source: str
+    torque_representation: str = "raw"
 
 
 def load_policy_from_checkpoint(
@@ -339,6 +341,7 @@ def load_policy_from_checkpoint(
         shape_meta=OmegaConf.to_container(cfg.shape_meta, resolve=True),  # set by load_policy
         control_hz=control_hz,
         source=source,
+        torque_representation=str(cfg.obs.get("torque_representation", "raw")),
     )
 
 
@@ -381,7 +384,10 @@ class PolicyServer:
         max_sessions: int = 64,
         max_connections: int = 16,
         name: str | None = None,
+        torque_representation: str = "raw",
     ):
+        torque_observation(np.zeros(16), np.zeros(14), torque_representation)  # validates it
+        self.torque_representation = torque_representation
         self.policy = policy.eval()
         self.shape_meta = _plain(shape_meta)
         self.specs, action_shape = parse_shape_meta(self.shape_meta)
@@ -438,7 +444,8 @@ class PolicyServer:
         return cls(
             loaded.policy, loaded.shape_meta,
             control_hz=control_hz if control_hz is not None else loaded.control_hz,
-            name=f"{type(loaded.policy).__name__} ({loaded.source})", **kwargs,
+            name=f"{type(loaded.policy).__name__} ({loaded.source})",
+            torque_representation=loaded.torque_representation, **kwargs,
         )
 
     @property
@@ -737,6 +744,16 @@ class PolicyServer:
         batch = {}
         for spec in self.specs:
             values = stacked[spec.key]
+            if spec.key == "joint_torque" and self.torque_representation != "raw":
+                if "robot_state" not in stacked:
+                    raise RequestError(
+                        "bad_observation",
+                        f"torque_representation={self.torque_representation!r} needs "
+                        "'robot_state' (joint positions) in every observation",
+                    )
+                values = torque_observation(
+                    stacked["robot_state"], values, self.torque_representation
+                ).astype(np.float32)
             if spec.type == "rgb":
                 tensor = frames_to_tensor(values, spec.shape[1:])
             else:

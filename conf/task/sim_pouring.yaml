@@ -23,6 +23,9 @@ shape_meta:
     joint_torque:
       shape: [14]
       type: low_dim
+    object_state:               # simulator ground truth: source, target pose [x y z qw qx qy qz]
+      shape: [14]
+      type: low_dim
   action:
     shape: [16]
 

@@ -10,7 +10,9 @@ the gripper commands; ``joint_torque`` (14,) = the torque each joint actuator ap
 (gravity, inertia and load included, like the iiwa's measured torque) with optional sensor
 noise and first-order low-pass filtering; ``ee_wrench`` (12,) = per arm [F, T] estimated
 from the torque residual after the arm's own gravity, J^T-pseudo-inverse, base frame, as the
-force the environment exerts on the TCP; ``timestamp`` [s].
+force the environment exerts on the TCP; ``object_state`` (14,) = the source and target
+containers' poses [x y z qw qx qy qz] (simulator ground truth, for low-dimensional policies);
+``timestamp`` [s].
 
 ``info`` holds the ground truth: subtask flags, failure labels, grain counts, object poses
 and the expert's phase when one is driving (``set_phase``).
@@ -466,6 +468,8 @@ class PouringEnv:
         obs["robot_state"] = self.robot_state()
         obs["joint_torque"] = self._torque.astype(np.float32)
         obs["ee_wrench"] = self.ee_wrench().astype(np.float32)
+        # Ground truth real data lacks: container poses, for low-dimensional policies.
+        obs["object_state"] = self.object_state()
         obs["timestamp"] = float(self.data.time)
         return obs
 

@@ -13,7 +13,7 @@ exp_name: quickstart
 task:
   dataset_path: data/quickstart_sim_pouring.zarr
   dataset:
-    n_demonstrations: 16
+    n_demonstrations: 20
   env_runner:
     n_trials: 4
     n_videos: 1
@@ -23,10 +23,10 @@ policy:
   num_inference_steps: 10   # DDIM over the thesis's 100-step schedule
 
 training:
-  num_epochs: 3
-  max_train_steps: 120      # batches per epoch: minutes, not hours, on a CPU
+  num_epochs: 4
+  max_train_steps: 150      # batches per epoch: minutes, not hours, on a CPU
   lr_warmup_steps: 20
   val_every: 1
-  sample_every: 3
-  rollout_every: 3          # the final epoch ends with the simulated evaluation
+  sample_every: 4
+  rollout_every: 4          # the final epoch ends with the simulated evaluation
   checkpoint_every: 1

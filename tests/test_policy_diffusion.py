@@ -172,9 +172,16 @@ def test_bad_inputs_raise_value_errors_naming_key_and_shapes():
     ):
         policy.predict_action(obs)
     obs = random_obs()
-    obs["camera_0"] = (obs["camera_0"] * 255).to(torch.uint8)
-    with pytest.raises(ValueError, match="rgb must be float in"):
+    obs["camera_0"] = (obs["camera_0"] * 255).to(torch.int16)
+    with pytest.raises(ValueError, match="rgb must be uint8 or float in"):
         policy.predict_action(obs)
+    # Camera bytes are accepted and read exactly like the same frames as floats in [0, 1].
+    as_bytes = random_obs()
+    as_bytes["camera_0"] = (as_bytes["camera_0"] * 255).to(torch.uint8)
+    as_floats = {**as_bytes, "camera_0": as_bytes["camera_0"].float() / 255}
+    from_bytes = policy.predict_action(as_bytes, generator=torch.Generator().manual_seed(0))
+    from_floats = policy.predict_action(as_floats, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(from_bytes["action"], from_floats["action"])
     with pytest.raises(ValueError, match=r"num_inference_steps must be in \[1, 100\], found 0"):
         policy.predict_action(random_obs(), num_inference_steps=0)
     with pytest.raises(

@@ -37,6 +37,7 @@ dataset:
   val_ratio: 0.1
   max_train_episodes: null
   in_memory: true
+  rgb_dtype: uint8              # frames leave the loader as bytes (4x less to move); the policy maps them
   torque_representation: ${obs.torque_representation}
 
 # Real data has no simulator: nothing to roll out during training.

@@ -44,6 +44,7 @@ dataset:
   val_ratio: 0.1
   max_train_episodes: null
   in_memory: true
+  rgb_dtype: uint8              # frames leave the loader as bytes (4x less to move); the policy maps them
   torque_representation: ${obs.torque_representation}
 
 # Closed-loop rollouts in the simulator on fixed evaluation seeds (disjoint from the

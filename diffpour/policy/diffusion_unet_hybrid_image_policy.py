@@ -150,9 +150,11 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
                 raise ValueError(
                     f"{where}['{key}']: expected shape {expected}, found {_fmt_shape(x.shape)}"
                 )
-            if key in self.rgb_keys and not x.is_floating_point():
+            # uint8 camera bytes are welcome too: the normalizer maps them to [0, 1].
+            if key in self.rgb_keys and not (x.is_floating_point() or x.dtype == torch.uint8):
                 raise ValueError(
-                    f"{where}['{key}']: rgb must be float in [0, 1], found dtype {x.dtype}"
+                    f"{where}['{key}']: rgb must be uint8 or float in [0, 1], found dtype "
+                    f"{x.dtype}"
                 )
             batch = x.shape[0]
             selected[key] = x[:, -to:] if last else x[:, :to]

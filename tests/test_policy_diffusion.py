@@ -12,12 +12,7 @@ from diffpour.policy.diffusion_unet_hybrid_image_policy import DiffusionUnetHybr
 SMALL_UNET = dict(diffusion_step_embed_dim=32, down_dims=(32, 64), kernel_size=3, n_groups=8)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def scheduler(kind="ddpm", prediction_type="epsilon"):

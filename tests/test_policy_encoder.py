@@ -9,13 +9,7 @@ from diffpour.model.vision.multi_image_obs_encoder import MultiImageObsEncoder
 from diffpour.model.vision.resnet import get_resnet
 from diffpour.policy.diffusion_unet_hybrid_image_policy import DiffusionUnetHybridImagePolicy
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny_shape_meta(h=64, w=80):

@@ -11,13 +11,7 @@ from diffpour.model.vision.spatial_softmax import SpatialSoftmax
 BN_SUFFIXES = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # The machine is shared: small convs run faster without thread oversubscription.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def torchvision_resnet18_layout() -> dict[str, tuple[int, ...]]:

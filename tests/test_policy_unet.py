@@ -8,13 +8,7 @@ import torch
 from diffpour.model.diffusion.conditional_unet1d import ConditionalUnet1D
 from diffpour.model.diffusion.positional_embedding import SinusoidalPosEmb
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def thesis_unet() -> ConditionalUnet1D:

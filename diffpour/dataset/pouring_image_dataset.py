@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import torch
 
+from diffpour.common.config import to_plain
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.common.sampler import SequenceSampler, downsample_mask, get_val_mask
 from diffpour.dataset.base_dataset import BaseImageDataset
@@ -20,18 +21,6 @@ from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinear
 
 RGB_DTYPES = ("float32", "uint8")
 _INV_255 = np.float32(1.0 / 255.0)
-
-
-def _plain(obj: Any) -> Any:
-    """OmegaConf containers -> dicts/lists, so shape_meta from Hydra works as given."""
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(obj, (DictConfig, ListConfig)):
-            return OmegaConf.to_container(obj, resolve=True)
-    except ImportError:  # pragma: no cover - omegaconf is a dependency
-        pass
-    return obj
 
 
 def frames_to_tensor(
@@ -95,7 +84,7 @@ class PouringImageDataset(BaseImageDataset):
         if n_obs_steps < 1 or n_obs_steps > horizon:
             raise ValueError(f"n_obs_steps must be in [1, horizon={horizon}], found {n_obs_steps}")
         self.dataset_path = str(dataset_path)
-        self.shape_meta = _plain(shape_meta)
+        self.shape_meta = to_plain(shape_meta)
         self.horizon = int(horizon)
         self.n_obs_steps = int(n_obs_steps)
         self.n_action_steps = int(n_action_steps)

@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from diffpour.common.config import to_plain
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
 from diffpour.dataset.shape_meta import ObsSpec, parse_shape_meta
 from diffpour.force.gravity import torque_observation
@@ -67,17 +68,6 @@ class RequestError(Exception):
         super().__init__(message)
         self.code = code
         self.message = message
-
-
-def _plain(obj: Any) -> Any:
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(obj, (DictConfig, ListConfig)):
-            return OmegaConf.to_container(obj, resolve=True)
-    except ImportError:  # pragma: no cover - omegaconf is a dependency
-        pass
-    return obj
 
 
 # ---------------------------------------------------------------------- observations
@@ -389,7 +379,7 @@ class PolicyServer:
         torque_observation(np.zeros(16), np.zeros(14), torque_representation)  # validates it
         self.torque_representation = torque_representation
         self.policy = policy.eval()
-        self.shape_meta = _plain(shape_meta)
+        self.shape_meta = to_plain(shape_meta)
         self.specs, action_shape = parse_shape_meta(self.shape_meta)
         self.action_dim = int(action_shape[0])
         self.n_obs_steps = int(policy.n_obs_steps)

@@ -6,7 +6,8 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
-from diffpour.dataset.pouring_image_dataset import PouringImageDataset, _plain
+from diffpour.common.config import to_plain
+from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.sim.collect import collect_demonstrations
 
 
@@ -25,7 +26,7 @@ def make_sim_pouring_dataset(
     interrupted collection) is completed. ``render_size`` defaults to the camera shape in
     ``shape_meta``.
     """
-    meta = _plain(shape_meta)
+    meta = to_plain(shape_meta)
     if render_size is None:
         rgb = [v["shape"] for v in meta["obs"].values() if v.get("type") == "rgb"]
         render_size = tuple(rgb[0][1:3]) if rgb else (240, 320)

@@ -9,13 +9,9 @@ from typing import Any
 import hydra
 import torch
 from hydra.errors import InstantiationException
-from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
-
-def _to_plain(value: Any) -> Any:
-    if isinstance(value, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(value, resolve=True)
-    return value
+from diffpour.common.config import to_plain
 
 
 def select_shape_meta(task_shape_meta: Mapping, obs_keys: Sequence[str]) -> dict:
@@ -25,8 +21,8 @@ def select_shape_meta(task_shape_meta: Mapping, obs_keys: Sequence[str]) -> dict
     the result as the config's top-level ``shape_meta``, which the dataset, the policy and
     the env runner receive (``${shape_meta}`` in the configs).
     """
-    task_shape_meta = _to_plain(task_shape_meta)
-    obs_keys = list(_to_plain(obs_keys))
+    task_shape_meta = to_plain(task_shape_meta)
+    obs_keys = list(to_plain(obs_keys))
     available = list(task_shape_meta.get("obs", {}))
     unknown = [key for key in obs_keys if key not in available]
     if unknown:

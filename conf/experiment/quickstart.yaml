@@ -6,7 +6,6 @@ defaults:
   - cpu_small
   - override /task: sim_pouring
   - override /obs: multi_view_torque
-  - override /noise_scheduler: ddim
 
 exp_name: quickstart
 
@@ -20,7 +19,7 @@ task:
     max_steps: 600
 
 policy:
-  num_inference_steps: 10   # DDIM over the thesis's 100-step schedule
+  num_inference_steps: 20   # DDPM, strided over the thesis's 100-step schedule
 
 training:
   num_epochs: 4

@@ -119,22 +119,13 @@ def test_eval_py_reports_per_dimension_action_error(sweep, tmp_path):
     assert list(detail["action_mse_per_dim"]) == KUKA_ACTION_NAMES
 
 
-@pytest.fixture
-def one_thread():
-    """Tiny models in this process: one thread (as the tiny preset sets), restored after."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _eval_config(*overrides):
     GlobalHydra.instance().clear()  # in case another test left Hydra initialised
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
         return compose(config_name="eval", overrides=list(overrides))
 
 
-def test_eval_uses_the_checkpoints_own_config_and_weights(sweep, tmp_path, one_thread):
+def test_eval_uses_the_checkpoints_own_config_and_weights(sweep, tmp_path, one_torch_thread):
     checkpoint = _run_dir(sweep[0], "single_view") / "checkpoints" / "latest.ckpt"
     logs = {}
     for use_ema in ("true", "false"):
@@ -148,7 +139,7 @@ def test_eval_uses_the_checkpoints_own_config_and_weights(sweep, tmp_path, one_t
     assert logs["true"]["metrics"] != logs["false"]["metrics"], "EMA and raw weights differ"
 
 
-def test_eval_refuses_overrides_the_checkpoint_does_not_fit(sweep, tmp_path, one_thread):
+def test_eval_refuses_overrides_the_checkpoint_does_not_fit(sweep, tmp_path, one_torch_thread):
     checkpoint = _run_dir(sweep[0], "multi_view") / "checkpoints" / "latest.ckpt"
     base = [f"checkpoint={checkpoint}", f"output_dir={tmp_path}"]
     overrides = [*base, "obs=multi_view_torque"]
@@ -162,7 +153,7 @@ def test_eval_refuses_overrides_the_checkpoint_does_not_fit(sweep, tmp_path, one
     assert not (tmp_path / EVAL_LOG).exists()
 
 
-def test_dataset_that_does_not_fit_the_variant_stops_before_training(tmp_path, one_thread):
+def test_dataset_that_does_not_fit_the_variant_stops_before_training(tmp_path, one_torch_thread):
     single_camera = write_synthetic_pouring_dataset(
         tmp_path / "one_camera.zarr", n_episodes=2, episode_length=12, image_shape=(48, 64),
         cameras=("camera_0",),

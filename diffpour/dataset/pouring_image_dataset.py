@@ -16,7 +16,7 @@ from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.common.sampler import SequenceSampler, downsample_mask, get_val_mask
 from diffpour.dataset.base_dataset import BaseImageDataset
 from diffpour.dataset.shape_meta import check_finite, parse_shape_meta, validate_against_shape_meta
-from diffpour.force.gravity import TORQUE_REPRESENTATIONS, torque_observation
+from diffpour.force.gravity import check_torque_representation, torque_observation
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
 
 RGB_DTYPES = ("float32", "uint8")
@@ -74,11 +74,7 @@ class PouringImageDataset(BaseImageDataset):
         rgb_dtype: str = "float32",
     ):
         super().__init__()
-        if torque_representation not in TORQUE_REPRESENTATIONS:
-            raise ValueError(
-                f"dataset {dataset_path}: torque_representation must be one of "
-                f"{TORQUE_REPRESENTATIONS}, found {torque_representation!r}"
-            )
+        check_torque_representation(torque_representation, f"dataset {dataset_path}: ")
         if rgb_dtype not in RGB_DTYPES:
             raise ValueError(f"rgb_dtype must be one of {RGB_DTYPES}, found {rgb_dtype!r}")
         if n_obs_steps < 1 or n_obs_steps > horizon:

@@ -33,7 +33,7 @@ from diffpour.env_runner.subtask_report import (
     format_subtask_table,
     subtask_counts,
 )
-from diffpour.force.gravity import torque_observation
+from diffpour.force.gravity import check_torque_representation, torque_observation
 
 VIDEO_KEYS = ("camera_0", "camera_1", "camera_2")
 
@@ -112,8 +112,7 @@ class SimPouringRunner(BaseRunner):
             self.env_kwargs.setdefault("image_size", tuple(rgb[0]))
         self.video_fps = float(self.env_kwargs.get("control_hz", 10.0))
         self.show_progress = show_progress
-        torque_observation(np.zeros(16), np.zeros(14), torque_representation)  # validates it
-        self.torque_representation = torque_representation
+        self.torque_representation = check_torque_representation(torque_representation)
 
     # -- observation handling -----------------------------------------------------------
     def _policy_obs(self, trials: list[_Trial], device: torch.device) -> dict[str, torch.Tensor]:

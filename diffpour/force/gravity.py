@@ -281,6 +281,16 @@ def residual_torque(robot_state: np.ndarray, joint_torque: np.ndarray,
 TORQUE_REPRESENTATIONS = ("raw", "residual")
 
 
+def check_torque_representation(representation: str, where: str = "") -> str:
+    """``representation`` if it is one of TORQUE_REPRESENTATIONS, else a ValueError."""
+    if representation not in TORQUE_REPRESENTATIONS:
+        raise ValueError(
+            f"{where}torque_representation must be one of {TORQUE_REPRESENTATIONS}, "
+            f"found {representation!r}"
+        )
+    return representation
+
+
 def torque_observation(robot_state: np.ndarray, joint_torque: np.ndarray,
                        representation: str) -> np.ndarray:
     """The torque a policy observes: ``raw`` as measured, or ``residual`` (τ − τ_grav(q)).
@@ -289,11 +299,7 @@ def torque_observation(robot_state: np.ndarray, joint_torque: np.ndarray,
     rollouts and the policy server all go through here, so a policy sees the same
     representation in training and at run time.
     """
-    if representation not in TORQUE_REPRESENTATIONS:
-        raise ValueError(
-            f"torque_representation must be one of {TORQUE_REPRESENTATIONS}, "
-            f"found {representation!r}"
-        )
+    check_torque_representation(representation)
     if representation == "raw":
         return np.asarray(joint_torque)
     single = np.ndim(joint_torque) == 1

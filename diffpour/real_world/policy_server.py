@@ -50,7 +50,7 @@ import torch
 from diffpour.common.config import to_plain
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
 from diffpour.dataset.shape_meta import ObsSpec, parse_shape_meta
-from diffpour.force.gravity import torque_observation
+from diffpour.force.gravity import check_torque_representation, torque_observation
 from diffpour.real_world import wire
 
 log = logging.getLogger(__name__)
@@ -376,8 +376,7 @@ class PolicyServer:
         name: str | None = None,
         torque_representation: str = "raw",
     ):
-        torque_observation(np.zeros(16), np.zeros(14), torque_representation)  # validates it
-        self.torque_representation = torque_representation
+        self.torque_representation = check_torque_representation(torque_representation)
         self.policy = policy.eval()
         self.shape_meta = to_plain(shape_meta)
         self.specs, action_shape = parse_shape_meta(self.shape_meta)

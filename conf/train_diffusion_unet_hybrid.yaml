@@ -23,6 +23,10 @@ n_obs_steps: 3
 n_action_steps: 6
 n_latency_steps: 0
 crop_shape: [216, 288]
+# What the model predicts for the arm joints: absolute targets (the thesis), or targets
+# relative to the current joint position (robot_state at the last observation step; the
+# gripper commands stay absolute). The policy always returns absolute targets.
+action_representation: absolute   # absolute | relative
 
 policy:
   _target_: diffpour.policy.diffusion_unet_hybrid_image_policy.DiffusionUnetHybridImagePolicy
@@ -50,6 +54,7 @@ policy:
   kernel_size: 5
   n_groups: 8
   cond_predict_scale: true
+  action_representation: ${action_representation}
 
 ema:
   _target_: diffpour.model.diffusion.ema_model.EMAModel

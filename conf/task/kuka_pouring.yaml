@@ -24,6 +24,7 @@ shape_meta:
       type: low_dim
   action:
     shape: [16]
+    joint_dims: 14              # leading dims that are joint positions (as in robot_state)
 
 dataset:
   _target_: diffpour.dataset.pouring_image_dataset.PouringImageDataset
@@ -39,6 +40,7 @@ dataset:
   in_memory: true
   rgb_dtype: uint8              # frames leave the loader as bytes (4x less to move); the policy maps them
   torque_representation: ${obs.torque_representation}
+  action_representation: ${action_representation}
 
 # Real data has no simulator: nothing to roll out during training.
 env_runner:

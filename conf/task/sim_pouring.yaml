@@ -28,6 +28,7 @@ shape_meta:
       type: low_dim
   action:
     shape: [16]
+    joint_dims: 14              # leading dims that are joint positions (as in robot_state)
 
 dataset:
   _target_: diffpour.sim.dataset.make_sim_pouring_dataset
@@ -46,6 +47,7 @@ dataset:
   in_memory: true
   rgb_dtype: uint8              # frames leave the loader as bytes (4x less to move); the policy maps them
   torque_representation: ${obs.torque_representation}
+  action_representation: ${action_representation}
 
 # Closed-loop rollouts in the simulator on fixed evaluation seeds (disjoint from the
 # collection seeds), scored with the thesis's subtasks. A trial ends at success, at its first

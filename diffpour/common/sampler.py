@@ -128,9 +128,11 @@ class SequenceSampler:
     def __len__(self) -> int:
         return len(self.indices)
 
-    def window_steps(self, idx: int, n: int | None = None) -> np.ndarray:
-        """Buffer indices of the first ``n`` window steps of sample ``idx`` (edge-padded)."""
-        ep_start, ep_end, offset = self.indices[idx]
+    def window_steps(self, idx: int | np.ndarray, n: int | None = None) -> np.ndarray:
+        """Buffer indices of the first ``n`` window steps of sample ``idx`` (edge-padded):
+        (n,) for one sample, (len(idx), n) for an array of samples."""
+        rows = self.indices[idx]
+        ep_start, ep_end, offset = rows[..., 0:1], rows[..., 1:2], rows[..., 2:3]
         n = self.sequence_length if n is None else n
         rel = np.clip(offset + np.arange(n), 0, ep_end - ep_start - 1)
         return rel + ep_start

@@ -17,6 +17,11 @@ from diffpour.common.sampler import SequenceSampler, downsample_mask, get_val_ma
 from diffpour.dataset.base_dataset import BaseImageDataset
 from diffpour.dataset.shape_meta import check_finite, parse_shape_meta, validate_against_shape_meta
 from diffpour.force.gravity import check_torque_representation, torque_observation
+from diffpour.model.common.action_representation import (
+    STATE_KEY,
+    check_action_representation,
+    to_relative,
+)
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
 
 RGB_DTYPES = ("float32", "uint8")
@@ -56,6 +61,10 @@ class PouringImageDataset(BaseImageDataset):
     uint8, and moving it from loader workers costs more than decoding it. The rgb fields
     of ``get_normalizer()`` map uint8 to [0, 1] on the batch's device, so a policy that
     normalizes its observations sees the same float images either way.
+
+    ``action_representation="relative"``: samples still hold absolute actions (the policy
+    converts), but ``get_normalizer()`` fits ``action`` on the relative chunks the policy
+    trains on (see ``diffpour.model.common.action_representation``).
     """
 
     def __init__(
@@ -72,9 +81,13 @@ class PouringImageDataset(BaseImageDataset):
         in_memory: bool = True,
         torque_representation: str = "raw",
         rgb_dtype: str = "float32",
+        action_representation: str = "absolute",
     ):
         super().__init__()
         check_torque_representation(torque_representation, f"dataset {dataset_path}: ")
+        self.relative_dims = check_action_representation(
+            action_representation, shape_meta, f"dataset {dataset_path}: "
+        )
         if rgb_dtype not in RGB_DTYPES:
             raise ValueError(f"rgb_dtype must be one of {RGB_DTYPES}, found {rgb_dtype!r}")
         if n_obs_steps < 1 or n_obs_steps > horizon:
@@ -86,6 +99,7 @@ class PouringImageDataset(BaseImageDataset):
         self.n_action_steps = int(n_action_steps)
         self.n_latency_steps = int(n_latency_steps)
         self.torque_representation = torque_representation
+        self.action_representation = action_representation
         self.rgb_dtype = rgb_dtype
         self.seed = seed
 
@@ -159,10 +173,20 @@ class PouringImageDataset(BaseImageDataset):
         """Low-dim obs and action fitted on this split's episodes; rgb keys identity."""
         rows = self._training_rows()
         data = {k: self._low_dim[k][rows] for k in self.low_dim_keys + ["action"]}
+        if self.relative_dims:
+            data["action"] = self._relative_action_chunks()
         normalizer = LinearNormalizer().fit(data, mode=mode, **kwargs)
         for key in self.rgb_keys:
             normalizer[key] = SingleFieldLinearNormalizer.create_identity()
         return normalizer
+
+    def _relative_action_chunks(self) -> torch.Tensor:
+        """(windows, horizon, Da) action chunks of this split, relative to each window's
+        current joint state (observation step ``n_obs_steps - 1``)."""
+        steps = self.sampler.window_steps(np.arange(len(self.sampler)))
+        action = torch.from_numpy(self._low_dim["action"][steps])
+        state = torch.from_numpy(self._low_dim[STATE_KEY][steps[:, self.n_obs_steps - 1]])
+        return to_relative(action, state, self.relative_dims)
 
     def get_all_actions(self) -> torch.Tensor:
         return torch.from_numpy(self._low_dim["action"][self._training_rows()].astype(np.float32))

@@ -14,6 +14,11 @@ diffusers scheduler with the same API), unnormalise. The executed chunk is
 observation, shifted by the expected latency). After each call ``last_timing`` holds the
 wall-clock seconds spent encoding (``encoder_s``), denoising (``denoise_s``) and in total.
 
+``action_representation="relative"``: the model predicts joint targets relative to the
+current joint position (``robot_state`` at the last observation step); ``compute_loss``
+converts the batch's absolute targets and ``predict_action`` converts back, so callers only
+see absolute targets (``diffpour.model.common.action_representation``).
+
 Inference precision: the UNet may be converted to bfloat16 (``policy.model.to(torch.bfloat16)``)
 to halve the weight traffic of each denoising step; the chunk and the scheduler stay float32.
 """
@@ -26,6 +31,12 @@ from collections.abc import Mapping, Sequence
 import torch
 import torch.nn.functional as F
 
+from diffpour.model.common.action_representation import (
+    STATE_KEY,
+    check_action_representation,
+    to_absolute,
+    to_relative,
+)
 from diffpour.model.common.normalizer import LinearNormalizer
 from diffpour.model.diffusion.conditional_unet1d import ConditionalUnet1D
 from diffpour.model.vision.multi_image_obs_encoder import MultiImageObsEncoder
@@ -52,8 +63,13 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         kernel_size: int = 5,
         n_groups: int = 8,
         cond_predict_scale: bool = True,
+        action_representation: str = "absolute",
     ):
         super().__init__()
+        self.action_representation = action_representation
+        self.relative_dims = check_action_representation(
+            action_representation, shape_meta, "policy: "
+        )
         action_shape = tuple(int(v) for v in shape_meta["action"]["shape"])
         if len(action_shape) != 1:
             raise ValueError(f"shape_meta action shape must be [Da], found {list(action_shape)}")
@@ -222,6 +238,8 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         naction = self.conditional_sample(global_cond, generator, num_inference_steps)
         t_denoised = self._clock()
         action_pred = self.normalizer["action"].unnormalize(naction)
+        if self.relative_dims:
+            action_pred = to_absolute(action_pred, obs[STATE_KEY][:, -1], self.relative_dims)
         start = self.n_obs_steps - 1 + self.n_latency_steps
         action = action_pred[:, start : start + self.n_action_steps]
         self.last_timing = {
@@ -250,7 +268,10 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         bsz = next(iter(obs.values())).shape[0]
         self._check_action(batch["action"], bsz)
         nobs = self.normalizer.normalize(obs)
-        trajectory = self.normalizer["action"].normalize(batch["action"])
+        action = batch["action"]
+        if self.relative_dims:
+            action = to_relative(action, obs[STATE_KEY][:, -1], self.relative_dims)
+        trajectory = self.normalizer["action"].normalize(action)
         global_cond = self.encode_obs(nobs)
 
         noise = torch.randn(trajectory.shape, device=trajectory.device)

@@ -86,6 +86,9 @@ def check_fits(trained_cfg: DictConfig, cfg: DictConfig, applied: list[str], sou
     # Same shapes but another torque representation would feed the policy foreign inputs.
     trained["torque_representation"] = trained_cfg.obs.get("torque_representation", "raw")
     requested["torque_representation"] = cfg.obs.get("torque_representation", "raw")
+    # The weights predict actions in the representation they were trained with.
+    trained["action_representation"] = trained_cfg.policy.get("action_representation", "absolute")
+    requested["action_representation"] = cfg.policy.get("action_representation", "absolute")
     if trained != requested:
         raise ValueError(
             f"{source} was trained with obs={trained_cfg.obs.name} on task "

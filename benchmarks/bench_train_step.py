@@ -1,12 +1,22 @@
-"""Seconds per training step (forward + backward + AdamW step, then the EMA update) and peak
-memory, for the CPU-sized preset and the thesis config, multi_view_torque variant.
+"""Seconds per training step and peak memory: float32 vs bf16 autocast, channels-last on/off.
 
-    python benchmarks/bench_train_step.py                       # both presets
+A step is forward + backward + AdamW step, then the EMA update; it is timed for the CPU-sized
+preset and the thesis config, multi_view_torque variant, in float32 and under bf16 autocast
+(``training.mixed_precision``), with the image encoders in the default or the channels-last
+layout (``policy.obs_encoder.channels_last``).
+
+    python benchmarks/bench_train_step.py                       # both presets, all 4 settings
     python benchmarks/bench_train_step.py --presets cpu_small --steps 5
+    python benchmarks/bench_train_step.py --mixed-precision no bf16 --channels-last off
 
-Each preset runs in its own process so that peak RSS is its own. A batch is drawn once from a
-synthetic dataset in the kuka_pouring schema (3 cameras at 240x320, resized by the dataset to
-the preset's image size) and reused, so data loading is not part of the figure.
+Each preset and setting runs in its own process so that peak RSS is its own. The float32,
+default-layout setting is always measured first, and every other setting is reported as a
+speed-up against it (baseline s/step / s/step, > 1 is faster). ``loss0`` is the first step's
+loss: every process draws the same batch, noise and timesteps, so it shows how far bf16
+moves the loss. A batch is drawn once from a synthetic dataset in the kuka_pouring schema
+(3 cameras at 240x320, resized by the dataset to the preset's image size) and reused, so data
+loading is not part of the figure. On a CPU the thesis preset runs at batch 8 unless
+``--batch-size`` says otherwise (at 64 it needs ~20 GB).
 """
 
 from __future__ import annotations
@@ -23,6 +33,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_STEPS = {"cpu_small": 5, "thesis": 2}
+CPU_BATCH_SIZE = {"thesis": 8}  # the preset's 64 does not fit a small machine's memory
+BASELINE = ("no", "off")  # (mixed precision, channels-last)
 
 
 def _mem_available_gib() -> float:
@@ -35,12 +47,13 @@ def _mem_available_gib() -> float:
 
 def measure(
     preset: str, steps: int, batch_size: int | None, threads: int | None, extra: list[str],
-    device_name: str = "cpu",
+    device_name: str = "cpu", mixed_precision: str = "no", channels_last: str = "off",
 ) -> dict:
     import torch
     from hydra import compose, initialize_config_dir
     from torch.utils.data import DataLoader
 
+    from diffpour.common.precision import autocast
     from diffpour.common.pytorch_util import to_device
     from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
     from diffpour.workspace.config_util import instantiate
@@ -48,14 +61,15 @@ def measure(
         TrainDiffusionUnetHybridWorkspace,
     )
 
-    if threads:
-        torch.set_num_threads(threads)
     with tempfile.TemporaryDirectory() as tmp:
         data = write_synthetic_pouring_dataset(Path(tmp) / "bench.zarr", n_episodes=2,
                                                episode_length=40, seed=0)
         overrides = ["task=kuka_pouring", f"+experiment={preset}", "obs=multi_view_torque",
                      f"task.dataset_path={data}", "logging.mode=disabled",
-                     "training.device=cpu"]
+                     "training.device=cpu", f"training.mixed_precision={mixed_precision}",
+                     f"policy.obs_encoder.channels_last={channels_last == 'on'}"]
+        if threads:  # applied by the workspace before it builds the model
+            overrides.append(f"training.num_threads={threads}")
         if batch_size:
             overrides.append(f"dataloader.batch_size={batch_size}")
         overrides += extra
@@ -84,11 +98,12 @@ def measure(
 
         model.train()
         n_params = sum(p.numel() for p in model.parameters())
-        step_times, ema_times = [], []
+        step_times, ema_times, losses = [], [], []
         for i in range(steps + 1):  # the first step warms up allocators and kernels
             sync()
             start = time.perf_counter()
-            loss = model.compute_loss(batch)
+            with autocast(workspace.mixed_precision, device):
+                loss = model.compute_loss(batch)
             loss.backward()
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
@@ -97,14 +112,19 @@ def measure(
             ema.step(model)
             sync()
             end = time.perf_counter()
+            losses.append(loss.item())
             if i > 0:
                 step_times.append(mid - start)
                 ema_times.append(end - mid)
-            print(f"{preset} step {i}: {mid - start:.3f} s (+ EMA {end - mid:.3f} s)",
-                  file=sys.stderr, flush=True)
+            print(f"{preset} {mixed_precision}/channels_last={channels_last} step {i}: "
+                  f"{mid - start:.3f} s (+ EMA {end - mid:.3f} s)", file=sys.stderr, flush=True)
     step_times.sort()
     return {
         "preset": " ".join([preset, *extra]),
+        "mixed_precision": mixed_precision,
+        "channels_last": channels_last,
+        "loss0": losses[0],
+        "loss_dtype": str(loss.dtype),
         "batch_size": int(batch_size),
         "image_shape": list(cfg.task.image_shape),
         "crop_shape": list(cfg.crop_shape),
@@ -126,9 +146,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["cpu_small", "thesis"])
     parser.add_argument("--steps", type=int, default=None, help="timed steps per preset")
-    parser.add_argument("--batch-size", type=int, default=None, help="override the preset's")
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help="override the preset's (default on a CPU: thesis 8)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
+    parser.add_argument("--mixed-precision", nargs="+", choices=["no", "bf16"],
+                        default=["no", "bf16"], help="training.mixed_precision values to time")
+    parser.add_argument("--channels-last", nargs="+", choices=["off", "on"],
+                        default=["off", "on"], help="policy.obs_encoder.channels_last to time")
     parser.add_argument("--override", action="append", default=[],
                         help="extra config override, e.g. rgb_model=resnet18 (repeatable)")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -137,30 +162,47 @@ def main() -> None:
     if args.child:
         preset = args.presets[0]
         steps = args.steps or DEFAULT_STEPS.get(preset, 3)
-        result = measure(preset, steps, args.batch_size, args.threads, args.override, args.device)
+        batch_size = args.batch_size
+        if batch_size is None and args.device == "cpu":
+            batch_size = CPU_BATCH_SIZE.get(preset)
+        result = measure(preset, steps, batch_size, args.threads, args.override, args.device,
+                         args.mixed_precision[0], args.channels_last[0])
         print(json.dumps(result))
         return
 
+    settings = [(mp, cl) for mp in args.mixed_precision for cl in args.channels_last]
+    settings = [BASELINE] + [s for s in settings if s != BASELINE]
     print(f"MemAvailable before: {_mem_available_gib():.1f} GiB", file=sys.stderr)
     results = []
     for preset in args.presets:
-        cmd = [sys.executable, __file__, "--child", "--presets", preset, "--device", args.device]
-        for flag, value in (("--steps", args.steps), ("--batch-size", args.batch_size),
-                            ("--threads", args.threads)):
-            if value is not None:
-                cmd += [flag, str(value)]
-        for override in args.override:
-            cmd += ["--override", override]
-        out = subprocess.run(cmd, check=True, stdout=subprocess.PIPE, text=True,
-                             env={**os.environ, "WANDB_MODE": "disabled"}).stdout
-        results.append(json.loads(out.strip().splitlines()[-1]))
+        for mixed_precision, channels_last in settings:
+            cmd = [sys.executable, __file__, "--child", "--presets", preset,
+                   "--device", args.device, "--mixed-precision", mixed_precision,
+                   "--channels-last", channels_last]
+            for flag, value in (("--steps", args.steps), ("--batch-size", args.batch_size),
+                                ("--threads", args.threads)):
+                if value is not None:
+                    cmd += [flag, str(value)]
+            for override in args.override:
+                cmd += ["--override", override]
+            out = subprocess.run(cmd, check=True, stdout=subprocess.PIPE, text=True,
+                                 env={**os.environ, "WANDB_MODE": "disabled"}).stdout
+            result = json.loads(out.strip().splitlines()[-1])
+            if (mixed_precision, channels_last) == BASELINE:
+                baseline = result
+            result["speedup_vs_fp32"] = baseline["step_s_median"] / result["step_s_median"]
+            result["loss0_diff_vs_fp32"] = result["loss0"] - baseline["loss0"]
+            results.append(result)
 
-    print(f"{'preset':<24} {'batch':>5} {'image':>12} {'params':>12} "
-          f"{'s/step':>8} {'EMA s':>7} {'peak RSS GiB':>13}")
+    print(f"{'preset':<24} {'precision':>9} {'ch.last':>7} {'batch':>5} {'image':>9} "
+          f"{'params':>12} {'s/step':>8} {'speedup':>7} {'EMA s':>7} {'peak RSS GiB':>12} "
+          f"{'loss0':>8}")
     for r in results:
         image = "x".join(str(v) for v in r["image_shape"][1:])
-        print(f"{r['preset']:<24} {r['batch_size']:>5} {image:>12} {r['parameters']:>12,} "
-              f"{r['step_s_median']:>8.2f} {r['ema_s_median']:>7.2f} {r['peak_rss_gib']:>13.2f}")
+        print(f"{r['preset']:<24} {r['mixed_precision']:>9} {r['channels_last']:>7} "
+              f"{r['batch_size']:>5} {image:>9} {r['parameters']:>12,} "
+              f"{r['step_s_median']:>8.2f} {r['speedup_vs_fp32']:>6.2f}x "
+              f"{r['ema_s_median']:>7.2f} {r['peak_rss_gib']:>12.2f} {r['loss0']:>8.4f}")
     print(json.dumps(results, indent=2))
 
 

@@ -44,6 +44,10 @@ policy:
     # fixed random projection, so the encoder refuses it: freeze only with pretrained
     # weights (policy.obs_encoder.rgb_model.weights=PATH); otherwise train it end to end.
     freeze_rgb: false
+    # Image encoders' conv weights and inputs in channels-last (NHWC) memory format, which
+    # oneDNN (CPU, bf16 especially) and cuDNN tensor cores prefer; same results to fp32
+    # rounding. benchmarks/bench_train_step.py measures whether it helps on a machine.
+    channels_last: false
   horizon: ${horizon}
   n_action_steps: ${n_action_steps}
   n_obs_steps: ${n_obs_steps}
@@ -89,7 +93,16 @@ training:
   device: auto            # cuda when available, else cpu
   seed: 42
   deterministic: false    # torch.use_deterministic_algorithms (bitwise-reproducible resume)
-  num_threads: null       # torch CPU threads (null: torch's default, one per core)
+  # torch CPU threads, applied when the workspace is created, before the model is built
+  # (null: torch's default, one per core). Inter-op threads can only be set before the
+  # process's first parallel work; later, a warning says they were kept.
+  num_threads: null
+  num_interop_threads: null
+  # "no" (float32) | "bf16": the forward pass and loss of each training step (and the
+  # validation loss) run under torch.autocast(<device type>, bfloat16); weights, gradients,
+  # optimizer, EMA and checkpoints stay float32, the loss is computed in float32, no grad
+  # scaler is needed. The sampled-action error stays float32. Quote "no": bare YAML no is false.
+  mixed_precision: "no"
   resume: true            # continue from checkpoints/latest.ckpt of the run directory
   lr_scheduler: cosine
   lr_warmup_steps: 500

@@ -7,6 +7,7 @@ import math
 import os
 import random
 import secrets
+import warnings
 from typing import Any
 
 import numpy as np
@@ -24,6 +25,7 @@ from diffpour.common.checkpoint import (
     remove_stale_tmp_files,
 )
 from diffpour.common.json_logger import JsonLogger
+from diffpour.common.precision import autocast, check_mixed_precision
 from diffpour.common.pytorch_util import dict_apply, to_device
 from diffpour.workspace.base_workspace import (
     BaseWorkspace,
@@ -59,6 +61,8 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
 
     def __init__(self, cfg: DictConfig, output_dir: str | os.PathLike | None = None):
         super().__init__(cfg, output_dir=output_dir)
+        self.mixed_precision = check_mixed_precision(cfg.training.get("mixed_precision", "no"))
+        self._configure_torch()  # threads before anything is built
         seed_everything(cfg.training.seed)
         self.model = build_policy(cfg)
         self.ema_model = copy.deepcopy(self.model) if cfg.training.use_ema else None
@@ -117,8 +121,18 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         )
 
     def _configure_torch(self) -> None:
-        if self.cfg.training.get("num_threads"):
-            torch.set_num_threads(int(self.cfg.training.num_threads))
+        training = self.cfg.training
+        if training.get("num_threads"):
+            torch.set_num_threads(int(training.num_threads))
+        interop = training.get("num_interop_threads")
+        if interop and torch.get_num_interop_threads() != int(interop):
+            try:  # torch allows it only before the process's first inter-op parallel work
+                torch.set_num_interop_threads(int(interop))
+            except RuntimeError as exc:
+                warnings.warn(
+                    f"training.num_interop_threads={interop} not applied (this process keeps "
+                    f"{torch.get_num_interop_threads()}): {exc}", stacklevel=2,
+                )
         if self.cfg.training.deterministic:
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
             torch.use_deterministic_algorithms(True)
@@ -164,7 +178,9 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         for batch_idx, batch in enumerate(val_loader):
             if max_steps is not None and batch_idx >= max_steps:
                 break
-            losses.append(policy.compute_loss(to_device(batch, device)).item())
+            with autocast(self.mixed_precision, device):
+                loss = policy.compute_loss(to_device(batch, device))
+            losses.append(loss.item())
         return float(np.mean(losses)) if losses else None
 
     @torch.no_grad()
@@ -173,12 +189,12 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         generator = torch.Generator(device=device).manual_seed(
             _epoch_seed(self.cfg.training.seed, self.epoch)
         )
+        # Always float32 (no autocast): the error of the policy as eval.py and the server run it.
         result = policy.predict_action(batch["obs"], generator=generator)
         return torch.nn.functional.mse_loss(result["action_pred"], batch["action"]).item()
 
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
-        self._configure_torch()
         device = resolve_device(cfg.training.device)
         self.topk.save_dir = self.checkpoint_dir
         self.write_config()
@@ -272,7 +288,9 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
                     break
                 if sampling_batch is None:
                     sampling_batch = dict_apply(batch, lambda t: t.clone())
-                loss = self.model.compute_loss(to_device(batch, device))
+                # Forward and loss in the configured precision; backward outside autocast.
+                with autocast(self.mixed_precision, device):
+                    loss = self.model.compute_loss(to_device(batch, device))
                 (loss / accumulate).backward()
                 pending += 1
                 last_batch = batch_idx == steps_per_epoch - 1

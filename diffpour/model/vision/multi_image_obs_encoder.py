@@ -15,6 +15,11 @@ randomly initialised ResNet is a fixed random projection that never learns the t
 ``freeze_rgb=True`` with a randomly initialised model raises ``ValueError`` instead of
 silently training on random features. Train end to end (``freeze_rgb=False``, the default
 and what the original hybrid policy does) when no pretrained weights are available.
+
+``channels_last=True`` keeps the image encoders' 4-D weights and their input images in the
+channels-last (NHWC) memory format, which oneDNN and cuDNN convolutions prefer. Only the
+memory layout changes: parameter names and shapes, checkpoints and results (to float32
+rounding) are those of the default layout.
 """
 
 from __future__ import annotations
@@ -106,8 +111,10 @@ class MultiImageObsEncoder(nn.Module):
         share_rgb_model: bool = False,
         imagenet_norm: bool = False,
         freeze_rgb: bool = False,
+        channels_last: bool = False,
     ):
         super().__init__()
+        self.channels_last = channels_last
         self.rgb_keys, self.low_dim_keys = split_obs_keys(shape_meta)
         self.key_shapes = {
             k: tuple(int(v) for v in m["shape"]) for k, m in shape_meta["obs"].items()
@@ -148,6 +155,8 @@ class MultiImageObsEncoder(nn.Module):
         if freeze_rgb:
             self.rgb_models.requires_grad_(False)
             self.rgb_models.eval()
+        if channels_last:
+            self.rgb_models.to(memory_format=torch.channels_last)
         self._feature_dim = self._compute_feature_dim()
 
     # ------------------------------------------------------------------ shapes
@@ -203,6 +212,8 @@ class MultiImageObsEncoder(nn.Module):
         return int(batch or 0)
 
     def _encode_rgb(self, model: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         if self.freeze_rgb:
             with torch.no_grad():
                 return model(x)

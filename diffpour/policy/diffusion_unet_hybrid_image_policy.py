@@ -47,6 +47,16 @@ def _fmt_shape(dims: Sequence) -> str:
     return "(" + ", ".join(str(d) for d in dims) + ")"
 
 
+def execution_slice(n_obs_steps: int, n_action_steps: int, n_latency_steps: int = 0) -> slice:
+    """The steps of a predicted (or training-window) chunk that are executed.
+
+    A chunk's step ``n_obs_steps - 1`` is the current observation's step; execution starts
+    ``n_latency_steps`` later and lasts ``n_action_steps``.
+    """
+    start = n_obs_steps - 1 + n_latency_steps
+    return slice(start, start + n_action_steps)
+
+
 class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
     def __init__(
         self,
@@ -240,8 +250,8 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         action_pred = self.normalizer["action"].unnormalize(naction)
         if self.relative_dims:
             action_pred = to_absolute(action_pred, obs[STATE_KEY][:, -1], self.relative_dims)
-        start = self.n_obs_steps - 1 + self.n_latency_steps
-        action = action_pred[:, start : start + self.n_action_steps]
+        steps = execution_slice(self.n_obs_steps, self.n_action_steps, self.n_latency_steps)
+        action = action_pred[:, steps]
         self.last_timing = {
             "encoder_s": t_encoded - t_start,
             "denoise_s": t_denoised - t_encoded,

@@ -113,6 +113,9 @@ training:
   use_ema: true
   val_every: 1
   sample_every: 5
+  # validation batches sampled every sample_every epochs: val_chunk_error, val_hold_still_error
+  # and val_chunk_error_vs_hold_still (joints' mean absolute error [rad], grippers left out)
+  max_sample_batches: 2
   rollout_every: 50
   checkpoint_every: 50
   max_train_steps: null   # batches per epoch (debugging)

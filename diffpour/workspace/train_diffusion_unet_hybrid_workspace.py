@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 import os
 import random
@@ -27,6 +28,11 @@ from diffpour.common.checkpoint import (
 from diffpour.common.json_logger import JsonLogger
 from diffpour.common.precision import autocast, check_mixed_precision
 from diffpour.common.pytorch_util import dict_apply, to_device
+from diffpour.env_runner.offline_eval import (
+    executed_chunk_errors,
+    hold_still_dims,
+    hold_still_summary,
+)
 from diffpour.workspace.base_workspace import (
     BaseWorkspace,
     capture_rng_state,
@@ -183,15 +189,42 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
             losses.append(loss.item())
         return float(np.mean(losses)) if losses else None
 
+    def _sampling_generator(self, device) -> torch.Generator:
+        return torch.Generator(device=device).manual_seed(
+            _epoch_seed(self.cfg.training.seed, self.epoch)
+        )
+
+    # Sampling is always float32 (no autocast): the policy as eval.py and the server run it.
     @torch.no_grad()
     def _sampled_action_mse(self, policy, batch, device) -> float:
         batch = to_device(batch, device)
-        generator = torch.Generator(device=device).manual_seed(
-            _epoch_seed(self.cfg.training.seed, self.epoch)
-        )
-        # Always float32 (no autocast): the error of the policy as eval.py and the server run it.
-        result = policy.predict_action(batch["obs"], generator=generator)
+        result = policy.predict_action(batch["obs"], generator=self._sampling_generator(device))
         return torch.nn.functional.mse_loss(result["action_pred"], batch["action"]).item()
+
+    @torch.no_grad()
+    def _val_chunk_errors(self, policy, val_loader, device) -> dict[str, float]:
+        """Executed-chunk joint error [rad] on validation batches, against holding still
+        (``val_chunk_error``, ``val_hold_still_error``, ``val_chunk_error_vs_hold_still``);
+        nothing without validation windows, joint dims or a robot_state observation."""
+        joint_dims = hold_still_dims(self.cfg.shape_meta)
+        if joint_dims is None:
+            return {}
+        generator = self._sampling_generator(device)
+        chunk_errors, hold_still_errors = [], []
+        max_batches = int(self.cfg.training.get("max_sample_batches", 2))
+        for batch in itertools.islice(val_loader, max_batches):
+            batch = to_device(batch, device)
+            executed = policy.predict_action(batch["obs"], generator=generator)["action"]
+            chunk, hold_still = executed_chunk_errors(
+                executed, batch, policy.n_obs_steps, policy.n_action_steps,
+                policy.n_latency_steps, joint_dims,
+            )
+            chunk_errors.append(chunk)
+            hold_still_errors.append(hold_still)
+        if not chunk_errors:
+            return {}
+        summary = hold_still_summary(torch.cat(chunk_errors), torch.cat(hold_still_errors))
+        return {f"val_{key}": value for key, value in summary.items()}
 
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
@@ -325,6 +358,7 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
             step_log["train_action_mse_error"] = self._sampled_action_mse(
                 policy, sampling_batch, device
             )
+            step_log.update(self._val_chunk_errors(policy, val_loader, device))
         self.model.train()
         self._log(step_log, json_logger, wandb_run)
         self.global_step += 1

@@ -305,9 +305,6 @@ def test_eval_rolls_out_ema_weights_with_the_checkpoint_normalizer_and_centre_cr
             "task=sim_pouring", "+experiment=tiny", f"task.dataset_path={demo.path}",
             "task.dataset.n_demonstrations=1", "logging.mode=disabled",
             "training.num_epochs=1", "training.rollout_every=1000",
-            # The tiny preset sizes the offline runner of task=kuka_pouring; these two keys
-            # would reach SimPouringRunner's constructor.
-            "~task.eval_runner.batch_size", "~task.eval_runner.max_windows",
         ])
     TrainDiffusionUnetHybridWorkspace(train_cfg, output_dir=tmp_path / "run").run()
     path = tmp_path / "run" / "checkpoints" / "latest.ckpt"

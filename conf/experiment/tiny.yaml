@@ -9,9 +9,6 @@ task:
   image_shape: [3, 48, 64]
   dataset:
     val_ratio: 0.25
-  eval_runner:
-    batch_size: 8
-    max_windows: 16
 
 crop_shape: [44, 58]
 

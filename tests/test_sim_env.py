@@ -53,6 +53,25 @@ def test_joint_targets_are_tracked(env):
     np.testing.assert_allclose(obs["robot_state"][:14], target[:14], atol=5e-3)
 
 
+def test_interpolated_targets_ramp_over_the_control_period():
+    """Held, a new target is reached quickly; ramped, the arm follows the ramp (half a step
+    behind after one period) and settles on the same target."""
+    moved = {}
+    for interpolate in (False, True):
+        e = PouringEnv(cameras=(), n_grains=(10, 10), interpolate_targets=interpolate)
+        e.reset(seed=1)
+        target = hold_action(e)
+        start = e.robot_state()[1]
+        target[1] += 0.05  # left A2
+        first, *_ = e.step(target)
+        for _ in range(10):
+            obs, *_ = e.step(target)
+        np.testing.assert_allclose(e.data.ctrl[e.arm_act], target[:14], atol=1e-9)
+        np.testing.assert_allclose(obs["robot_state"][:14], target[:14], atol=5e-3)
+        moved[interpolate] = (first["robot_state"][1] - start) / 0.05
+    assert moved[True] < 0.8 * moved[False]
+
+
 def test_reset_randomizes_per_seed_and_reproduces(env):
     env.reset(seed=11)
     first = (env.object_state().copy(), env.n_active, env.fill_mass)

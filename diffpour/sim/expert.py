@@ -3,8 +3,11 @@
 Order (thesis Table 5.2): the RIGHT arm reaches, grasps and lifts the empty target and holds
 it; the LEFT arm reaches, grasps and lifts the filled source, approaches the target, tilts
 about the source's lip until the grains flow, waits until the source is empty, turns
-upright and both arms return home. Every seed draws its own speeds, pour angle, pour
-duration and waypoints, so the demonstrations are multimodal.
+upright and backs off; the right arm sets the filled target down on the table and lets go
+(carried home it would tilt with the hand and lose grains), and both arms return home.
+Every seed draws its own speeds, pour angle, pour duration and waypoints, so the
+demonstrations are multimodal. Joint speeds stay below ``SPEED_FRACTION`` of the iiwa's
+data-sheet limits, as a teleoperator's would.
 
 The expert reads the simulator's ground truth (container poses, grain counts) the way a
 teleoperator reads the scene, and outputs the env's 16-d action (joint targets from IK).
@@ -20,7 +23,10 @@ from enum import IntEnum
 import mujoco
 import numpy as np
 
-from diffpour.sim.pouring_env import ARMS, PouringEnv, grasp_rotation
+from diffpour.sim.pouring_env import ARMS, JOINT_SPEED_LIMITS, PouringEnv, grasp_rotation
+
+# Fraction of the data-sheet joint speed the expert never exceeds.
+SPEED_FRACTION = 0.5
 
 
 class Phase(IntEnum):
@@ -34,8 +40,9 @@ class Phase(IntEnum):
     POUR = 7
     WAIT = 8
     UPRIGHT = 9
-    RETURN_HOME = 10
-    DONE = 11
+    PLACE = 10
+    RETURN_HOME = 11
+    DONE = 12
 
 
 @dataclass(frozen=True)
@@ -136,6 +143,7 @@ class ScriptedExpert:
         self.rng = np.random.default_rng(None if seed is None else seed + 7919)
         self.params = ExpertParams.sample(self.rng)
         self.dt = env.control_dt
+        self.max_joint_step = SPEED_FRACTION * JOINT_SPEED_LIMITS * self.dt
         self.q_cmd = {arm: env.home_q[7 * k : 7 * k + 7].copy() for k, arm in enumerate(ARMS)}
         self.grip = {"left": 0.0, "right": 0.0}
         self.phase = Phase.RIGHT_REACH
@@ -151,33 +159,69 @@ class ScriptedExpert:
     def _tcp_cmd(self, arm: str) -> tuple[np.ndarray, np.ndarray]:
         return self.env.ik[arm].forward(self.q_cmd[arm])
 
-    def _goto_pose(self, arm: str, pos: np.ndarray, rot: np.ndarray) -> None:
+    def _solve(self, arm: str, pos: np.ndarray, rot: np.ndarray, q_from: np.ndarray):
         k = ARMS.index(arm)
         rest = self.env.home_q[7 * k : 7 * k + 7]
-        q, _ = self.env.ik[arm].solve(pos, rot, self.q_cmd[arm], rest, max_iters=30)
-        self.q_cmd[arm] = q
+        q, _ = self.env.ik[arm].solve(pos, rot, q_from, rest, max_iters=30)
+        return q
+
+    def _speed_excess(self, arm: str, q: np.ndarray) -> float:
+        """Largest joint step from the current command to ``q``, in units of the limit."""
+        return float(np.max(np.abs(q - self.q_cmd[arm]) / self.max_joint_step))
+
+    def _goto_pose(self, arm: str, pos: np.ndarray, rot: np.ndarray) -> None:
+        """One step towards the pose; a step over the speed limit is scaled down as a whole
+        (clipping joints one by one would break the elbow's null-space motion)."""
+        q = self._solve(arm, pos, rot, self.q_cmd[arm])
+        excess = self._speed_excess(arm, q)
+        self.q_cmd[arm] = self.q_cmd[arm] + (q - self.q_cmd[arm]) / max(1.0, excess)
+
+    def _follow(self, arm: str, path: np.ndarray) -> Iterator:
+        """Commands a joint path (one sample per planned control step), slowed down where a
+        step would exceed the speed limit: the geometry of the path is kept, its timing
+        stretched (where the redundant elbow swings, say)."""
+        u, last = 0.0, len(path) - 1
+
+        def at(x: float) -> np.ndarray:
+            i = min(int(x), last - 1)
+            return path[i] + (x - i) * (path[i + 1] - path[i])
+
+        while u < last:
+            u_next = min(u + 1.0, float(last))
+            # The path is a straight line within a sample interval: a few rescalings find
+            # the furthest point within the speed limit, also across a sample.
+            for _ in range(4):
+                excess = self._speed_excess(arm, at(u_next))
+                if excess <= 1.0:
+                    break
+                u_next = u + (u_next - u) / excess
+            q = at(u_next)
+            self.q_cmd[arm] += (q - self.q_cmd[arm]) / max(1.0, self._speed_excess(arm, q))
+            u = u_next
+            yield
 
     def _duration(self, dist: float, angle: float, minimum: float = 1.0) -> float:
         p = self.params
         return max(minimum, dist / p.speed, angle / p.turn_speed)
 
     def _move(self, arm: str, pos: np.ndarray, rot: np.ndarray, phase: Phase) -> Iterator:
+        """A min-jerk Cartesian line to the pose, through the IK, at the expert's speed."""
         self.phase = phase
         pos0, rot0 = self._tcp_cmd(arm)
         duration = self._duration(np.linalg.norm(pos - pos0), rotation_angle(rot0, rot))
         n = max(1, round(duration / self.dt))
+        path = [self.q_cmd[arm].copy()]
         for i in range(1, n + 1):
             s = min_jerk(i / n)
-            self._goto_pose(arm, pos0 + s * (pos - pos0), slerp(rot0, rot, s))
-            yield
+            path.append(self._solve(arm, pos0 + s * (pos - pos0), slerp(rot0, rot, s), path[-1]))
+        yield from self._follow(arm, np.array(path))
 
     def _move_joints(self, arm: str, q_goal: np.ndarray, phase: Phase, duration: float) -> Iterator:
         self.phase = phase
         q0 = self.q_cmd[arm].copy()
         n = max(1, round(duration / self.dt))
-        for i in range(1, n + 1):
-            self.q_cmd[arm] = q0 + min_jerk(i / n) * (q_goal - q0)
-            yield
+        yield from self._follow(arm, np.array([q0 + min_jerk(i / n) * (q_goal - q0)
+                                               for i in range(n + 1)]))
 
     def _gripper(self, arm: str, goal: float, phase: Phase, hold: float) -> Iterator:
         self.phase = phase
@@ -197,8 +241,10 @@ class ScriptedExpert:
     def _container_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         return self.env.container_pose(name)
 
-    def _grasp_pose(self, arm: str, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(TCP position, rotation, approach axis) for a side grasp of a standing container.
+    def _grasp_pose(self, arm: str, name: str, pitch: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(grasp TCP position, rotation, stand-off position) for a side grasp of a standing
+        container, the hand tilted ``pitch`` downwards.
 
         The left hand comes from its base; the right hand grasps the target from its outer
         side, so that the two hands stay apart while the source is tilted over the target.
@@ -207,16 +253,16 @@ class ScriptedExpert:
         centre, _ = self._container_pose(name)
         base = self.env.data.xpos[self.env.model.body(f"{arm}/link_0").id]
         yaw = math.atan2(centre[1] - base[1], centre[0] - base[0])
-        pitch = self.params.left_pitch
         if arm == "right":
-            yaw, pitch = self.params.right_yaw, self.params.right_pitch
+            yaw = self.params.right_yaw
         rot = grasp_rotation(yaw, pitch)
         pos = centre + np.array([0.0, 0.0, self.params.grasp_height * geom.height])
-        return pos, rot, rot[:, 2]
+        pre = pos - self.params.pregrasp_distance * rot[:, 2] + np.array([0.0, 0.0, 0.03])
+        return pos, rot, pre
 
     def _reach_and_grasp(self, arm: str, name: str, reach: Phase, grasp: Phase) -> Iterator:
-        pos, rot, approach = self._grasp_pose(arm, name)
-        pre = pos - self.params.pregrasp_distance * approach + np.array([0.0, 0.0, 0.03])
+        pitch = self.params.left_pitch if arm == "left" else self.params.right_pitch
+        pos, rot, pre = self._grasp_pose(arm, name, pitch)
         # Come from above the stand-off point: a straight line from home could sweep the
         # fingers through the container.
         yield from self._move(arm, pre + np.array([0.0, 0.0, self.params.hover_height]), rot,
@@ -335,6 +381,18 @@ class ScriptedExpert:
         s_pos, s_rot = self._container_pose("source")
         back = s_pos + np.array([0.0, 0.0, 0.04]) - towards * 0.08
         yield from self._move("left", *self._tcp_for_container(rel_s, back, s_rot), Phase.UPRIGHT)
+
+        # Right arm: set the filled target down below where it was held, let go, withdraw
+        # along the approach axis.
+        rel_t = self._relative("right", "target")
+        t_pos, t_rot = self._container_pose("target")
+        on_table = np.array([t_pos[0], t_pos[1], 0.003])
+        yield from self._move("right", *self._tcp_for_container(rel_t, on_table, t_rot),
+                              Phase.PLACE)
+        yield from self._gripper("right", 0.0, Phase.PLACE, hold=0.3)
+        tcp_pos, tcp_rot = self._tcp_cmd("right")
+        withdraw = tcp_pos - self.params.pregrasp_distance * tcp_rot[:, 2] + [0.0, 0.0, 0.03]
+        yield from self._move("right", withdraw, tcp_rot, Phase.PLACE)
 
         for arm in ARMS:
             k = ARMS.index(arm)

@@ -1,8 +1,10 @@
 """Dual-arm pouring environment (gymnasium-style) on MuJoCo.
 
 Action (16,): absolute joint targets left q1..q7, right q1..q7 [rad], then left and right
-gripper commands in [0 open, 1 closed]; held for one control period (10 Hz by default) and
-tracked by the joint position servos of ``assets/iiwa7.xml``.
+gripper commands in [0 open, 1 closed], one per control period (10 Hz by default), tracked by
+the joint position servos of ``assets/iiwa7.xml``. Each target is held for the whole period,
+or, with ``interpolate_targets`` (as the robot's controller interpolates a slow command),
+ramped linearly from the previous command over the period's physics steps.
 
 Observation: the ``kuka_pouring`` dataset keys: ``camera_0`` (top), ``camera_1`` (left
 wrist), ``camera_2`` (right wrist) uint8 (H, W, 3); ``robot_state`` (16,) = joint angles and
@@ -39,6 +41,8 @@ ARMS = ("left", "right")
 CAMERAS = ("camera_0", "camera_1", "camera_2")
 FINGER_TRAVEL = 0.025  # [m] per finger, gripper command 1.0
 OBJECT_STATE_DIM = 14  # source pos(3) quat(4), target pos(3) quat(4)
+# Maximum joint speeds of the LBR iiwa 7 R800 (data sheet) [rad/s], A1..A7.
+JOINT_SPEED_LIMITS = np.radians([98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 180.0])
 
 # Home TCP pose of the right arm (the left one is its mirror image in y).
 HOME_TCP = np.array([0.64, -0.30, 0.32])
@@ -79,6 +83,7 @@ class PouringEnvConfig:
     image_size: tuple[int, int] = (240, 320)
     cameras: tuple[str, ...] = CAMERAS
     control_hz: float = 10.0
+    interpolate_targets: bool = False
     torque_noise_std: float = 0.05  # [Nm] per physics step, before the filter
     torque_lowpass_hz: float | None = 20.0
     n_grains: tuple[int, int] = (70, 110)
@@ -309,22 +314,25 @@ class PouringEnv:
         else:
             self._torque = np.array(measured, dtype=float)
 
-    def apply_action(self, action: np.ndarray) -> None:
+    def _joint_targets(self, action: np.ndarray) -> np.ndarray:
         action = np.asarray(action, dtype=float)
         if action.shape != (16,):
             raise ValueError(f"PouringEnv.step: action shape expected (16,), found {action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError("PouringEnv.step: action contains NaN or Inf")
-        # Targets beyond the joint limits are clipped, as the robot's controller would.
-        jr = self.model.jnt_range[self.model.actuator_trnid[self.arm_act, 0]]
-        self.data.ctrl[self.arm_act] = np.clip(action[:14], jr[:, 0], jr[:, 1])
         self.gripper_cmd = np.clip(action[14:16], 0.0, 1.0)
         self.data.ctrl[self.grip_act] = self.gripper_cmd * FINGER_TRAVEL
+        # Targets beyond the joint limits are clipped, as the robot's controller would.
+        jr = self.model.jnt_range[self.model.actuator_trnid[self.arm_act, 0]]
+        return np.clip(action[:14], jr[:, 0], jr[:, 1])
 
     def step(self, action: np.ndarray):
-        self.apply_action(action)
+        target = self._joint_targets(action)
+        previous = self.data.ctrl[self.arm_act].copy()
         self._peak_container_force = 0.0
-        for _ in range(self.n_substeps):
+        for i in range(1, self.n_substeps + 1):
+            ramp = i / self.n_substeps if self.config.interpolate_targets else 1.0
+            self.data.ctrl[self.arm_act] = previous + ramp * (target - previous)
             self._physics_step()
         self.step_count += 1
         tilt = self._source_tilt()

@@ -46,7 +46,7 @@
           material="table_mat" contype="1" conaffinity="1" friction="0.8 0.01 0.001"/>
     <geom name="bench" type="box" size="0.12 0.6 0.01" pos="0.0 0 0.01" material="bench_mat"
           contype="0" conaffinity="0"/>
-    <camera name="camera_0" pos="0.5 0 0.95" xyaxes="0 -1 0 0.985 0 0.175" fovy="55"/>
+    <camera name="camera_0" pos="0.63 0 0.70" xyaxes="0 -1 0 1 0 0" fovy="40"/>
 
     <frame name="left_mount" pos="0 0.4 0.02">
       <attach model="iiwa" body="link_0" prefix="left/"/>

@@ -10,7 +10,7 @@ import pytest
 
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
-from diffpour.sim.collect import ATTRS_KEY, collect_demonstrations
+from diffpour.sim.collect import ATTRS_KEY, SIM_VERSION, collect_demonstrations
 from diffpour.sim.dataset import make_sim_pouring_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,7 +54,16 @@ def test_store_has_the_dataset_schema(store):
     assert ep["grains_target"][-1] == total and ep["grains_spilled"][-1] == 0
     # The action of a step is the next step's joint target: the arms follow it.
     np.testing.assert_allclose(ep["robot_state"][1:, :14], ep["action"][:-1, :14], atol=0.03)
-    assert rb.attrs[ATTRS_KEY]["episode_seeds"] == [0]
+    # The first seed that succeeded (which one depends on the CPU: a pour is chaotic in the
+    # last bits), every seed before it tried and failed.
+    state = rb.attrs[ATTRS_KEY]
+    (seed,) = state["episode_seeds"]
+    assert state["tried"] == list(range(seed + 1))
+    assert sorted(int(s) for s in state["failures"]) == list(range(seed))
+    (fill,) = state["episode_fill"]
+    assert fill["n_grains"] == total and 0.10 <= fill["fill_mass"] <= 0.30
+    assert state["sim_version"] == SIM_VERSION
+    assert rb.attrs["source_container_mass"] > 0 and rb.attrs["phase_names"][0] == "RIGHT_REACH"
 
 
 def test_pouring_image_dataset_accepts_the_store(store):
@@ -77,8 +86,10 @@ def test_cli_continues_an_existing_store_in_parallel(store):
     assert "2 demonstrations" in out.stdout
     rb = ReplayBuffer.open(store)
     assert rb.n_episodes == 2
-    seeds = rb.attrs[ATTRS_KEY]["episode_seeds"]
-    assert len(set(seeds)) == 2 and seeds[0] == 0
+    state = rb.attrs[ATTRS_KEY]
+    seeds = state["episode_seeds"]
+    assert len(set(seeds)) == 2 and len(state["episode_fill"]) == 2
+    assert seeds[0] == min(s for s in state["tried"] if str(s) not in state["failures"])
     # Already complete: nothing more is collected.
     again = collect_demonstrations(store, n_episodes=2, progress=False)
     assert again["added"] == 0 and again["episodes"] == 2
@@ -90,6 +101,19 @@ def test_task_dataset_uses_an_existing_store_without_collecting(store):
                                   n_obs_steps=3, n_action_steps=6)
     assert ReplayBuffer.open(store).n_episodes == before
     assert len(ds) > 0 and ds[0]["action"].shape == (8, 16)
+
+
+def test_collection_refuses_to_mix_simulator_versions(store, tmp_path):
+    import shutil
+
+    old = tmp_path / "old.zarr"
+    shutil.copytree(store, old)
+    rb = ReplayBuffer.open(old, mode="a")
+    rb.attrs[ATTRS_KEY] = {**rb.attrs[ATTRS_KEY], "sim_version": SIM_VERSION - 1}
+    before = rb.n_episodes
+    with pytest.raises(ValueError, match=f"simulator version {SIM_VERSION - 1}"):
+        collect_demonstrations(old, n_episodes=before + 1, render_size=SIZE, progress=False)
+    assert ReplayBuffer.open(old).n_episodes == before
 
 
 def test_collection_refuses_to_append_to_a_store_it_did_not_collect(tmp_path):

@@ -57,9 +57,10 @@ def grain_mass(episode: Mapping[str, np.ndarray], attrs: Mapping, episode_index:
 
     Looks for ``data/grain_mass`` (per step), then ``attrs["grain_mass"]`` / ``attrs
     ["fill_mass"]`` (one value, or one per episode; a fill mass is shared by the grains counted
-    at the first step). A simulated collection that records neither is replayed: the
-    simulator's reset with the episode's seed (``attrs["sim_collection"]``) draws the same
-    fill, which is checked against the episode's grain count.
+    at the first step), then the fill the simulator's collection recorded per episode
+    (``attrs["sim_collection"]["episode_fill"]``). An older simulated collection that records
+    none is replayed: the simulator's reset with the episode's seed draws the same fill, which
+    is checked against the episode's grain count.
     """
     if "grain_mass" in episode:
         return float(np.asarray(episode["grain_mass"]).reshape(-1)[0])
@@ -72,7 +73,11 @@ def grain_mass(episode: Mapping[str, np.ndarray], attrs: Mapping, episode_index:
         if key == "grain_mass":
             return float(value)
         return float(value) / n_grains if n_grains else None
-    seeds = (attrs.get("sim_collection") or {}).get("episode_seeds") or []
+    collection = attrs.get("sim_collection") or {}
+    fills = collection.get("episode_fill") or []
+    if episode_index < len(fills) and fills[episode_index]["n_grains"] == n_grains:
+        return float(fills[episode_index]["fill_mass"]) / n_grains
+    seeds = collection.get("episode_seeds") or []
     if episode_index < len(seeds) and n_grains:
         fill, count = simulated_fill(int(seeds[episode_index]))
         if count == n_grains:

@@ -6,6 +6,10 @@
 the same command again after an interruption continues where it stopped (seeds already
 tried, successful or not, are skipped). Failed demonstrations are not stored; the summary
 says how many failed and why. Workers are separate processes, each with its own simulator.
+
+The store's attributes record the collection (``sim_collection``: seeds tried, the seed,
+fill mass [kg] and grain count of every episode, failures), the containers' masses and the
+expert's phase names, so the force analysis needs no replay of the simulator.
 """
 
 from __future__ import annotations
@@ -24,6 +28,9 @@ from tqdm import tqdm
 from diffpour.common.replay_buffer import ReplayBuffer
 
 ATTRS_KEY = "sim_collection"
+# Raised whenever a change to the simulator or the expert changes the demonstrations, so a
+# store never mixes episodes of two versions.
+SIM_VERSION = 2
 STEP_KEYS_INT = (
     "phase", "grains_source", "grains_target", "grains_spilled", "grains_flight"
 )
@@ -62,6 +69,7 @@ def _run_seed(seed: int) -> dict[str, Any]:
         "success": success,
         "failure_mode": info["failure_mode"] if not success else "none",
         "grains": info["grains"],
+        "fill": {"fill_mass": float(info["fill_mass"]), "n_grains": int(info["grains"]["total"])},
         "n_steps": len(steps),
     }
     if success:
@@ -79,6 +87,17 @@ def _open_store(output: str | os.PathLike) -> ReplayBuffer:
     return ReplayBuffer.create(path)
 
 
+def _describe_scene(rb: ReplayBuffer, env_kwargs: Mapping[str, Any]) -> None:
+    """Constants of the collection the force analysis reads: container masses, phase names."""
+    from diffpour.sim.expert import Phase
+    from diffpour.sim.pouring_env import PouringEnvConfig
+
+    scene = PouringEnvConfig(**env_kwargs).scene
+    rb.attrs["source_container_mass"] = float(scene.source.mass)
+    rb.attrs["target_container_mass"] = float(scene.target.mass)
+    rb.attrs["phase_names"] = [phase.name for phase in Phase]
+
+
 def _seeds(start: int, tried: set[int]) -> Iterator[int]:
     seed = start
     while True:
@@ -91,6 +110,7 @@ def _record(rb: ReplayBuffer, state: dict, result: dict) -> None:
     state["tried"].append(int(result["seed"]))
     if result["success"]:
         state["episode_seeds"].append(int(result["seed"]))
+        state["episode_fill"].append(result["fill"])
     else:
         state["failures"][str(result["seed"])] = result["failure_mode"]
     rb.attrs[ATTRS_KEY] = state
@@ -122,8 +142,11 @@ def collect_demonstrations(
     state.setdefault("tried", [])
     state.setdefault("episode_seeds", [])
     state.setdefault("failures", {})
-    # An interrupted append may have committed an episode whose seed was not recorded.
+    state.setdefault("episode_fill", [])
+    # A seed is recorded before its episode: an append interrupted in between leaves a seed
+    # without an episode, trimmed here.
     state["episode_seeds"] = state["episode_seeds"][: rb.n_episodes]
+    state["episode_fill"] = state["episode_fill"][: rb.n_episodes]
     missing = max(0, n_episodes - rb.n_episodes)
     summary = {"output": str(output), "added": 0, "failed": 0, "failure_modes": {}}
     if missing == 0:
@@ -136,6 +159,15 @@ def collect_demonstrations(
             f"collect (no '{ATTRS_KEY}' attribute); it needs {n_episodes}. For recorded data "
             "use task=kuka_pouring, or give the simulated task a new dataset_path."
         )
+    found_version = state.get("sim_version", 1)
+    if rb.n_episodes > 0 and found_version != SIM_VERSION:
+        raise ValueError(
+            f"collect: {output} holds {rb.n_episodes} demonstrations of simulator version "
+            f"{found_version}, this is version {SIM_VERSION}; collect into a new path (or "
+            "delete the old store) rather than mixing the two."
+        )
+    state["sim_version"] = SIM_VERSION
+    _describe_scene(rb, env_kwargs)
     max_attempts = max_attempts or 3 * missing + 10
     seeds = _seeds(seed_offset, set(state["tried"]))
     modes: Counter = Counter()

@@ -275,9 +275,11 @@ def test_oracle_through_the_runner_replays_the_demonstration(demo, direct, tmp_p
         for key in ("camera_0", "camera_1", "camera_2"):
             shown = normalizer[key].normalize(torch.from_numpy(seen[key]))
             trained = normalizer[key].normalize(window[key])
-            # The stored frames are JPEG (mean error ~0.01 at this size); swapped colour
-            # channels or a mirrored view differ by 0.02-0.1, a wrong scale by ~0.5.
-            bound = 0.015 if t == 0 else 0.03  # t=0: the very same state
+            # The runner passes renders through the store's JPEG codec, so the very same
+            # state (t=0) gives the very same frame; later, replayed states differ from the
+            # recorded ones in the last bits. Swapped colour channels or a mirrored view
+            # differ by 0.02-0.1, a wrong scale by ~0.5.
+            bound = 1e-6 if t == 0 else 0.03
             assert (shown - trained).abs().mean() < bound, (key, t)
     assert trial["right_grasp"] and trial["left_grasp"]
 

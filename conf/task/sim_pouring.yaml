@@ -60,6 +60,7 @@ env_runner:
   n_action_steps: ${n_action_steps}
   n_latency_steps: ${n_latency_steps}
   torque_representation: ${obs.torque_representation}
+  frame_codec: jpeg              # renders go through the store's codec, as the training frames did
   n_trials: 4
   seed_start: 1000000
   max_steps: 900
@@ -78,6 +79,7 @@ eval_runner:
   n_action_steps: ${n_action_steps}
   n_latency_steps: ${n_latency_steps}
   torque_representation: ${obs.torque_representation}
+  frame_codec: jpeg              # renders go through the store's codec, as the training frames did
   n_trials: 20
   seed_start: 1000000
   max_steps: 900

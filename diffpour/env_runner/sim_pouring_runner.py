@@ -5,6 +5,10 @@ a chunk, and ``n_action_steps`` of it are executed before the next inference. Wi
 ``n_latency_steps`` > 0 the arms hold their last target for that many control steps before
 the chunk starts (the time inference takes on the robot); the policy already skips those
 steps at the start of its chunk.
+
+Rendered frames go through the codec the training frames were stored with
+(``frame_codec``: JPEG, the collection's default), so the policy sees the same compression
+artefacts in rollouts as in training.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import numpy as np
 import torch
 import tqdm
 
+from diffpour.common.codecs import jpeg_codec
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
 from diffpour.dataset.shape_meta import parse_shape_meta
 from diffpour.env_runner.base_runner import BaseRunner
@@ -36,6 +41,7 @@ from diffpour.env_runner.subtask_report import (
 from diffpour.force.gravity import check_torque_representation, torque_observation
 
 VIDEO_KEYS = ("camera_0", "camera_1", "camera_2")
+FRAME_CODECS = {"jpeg": jpeg_codec, "none": None}
 
 
 def make_pouring_env(**env_kwargs):
@@ -93,6 +99,7 @@ class SimPouringRunner(BaseRunner):
         num_inference_steps: int | None = None,
         env_kwargs: dict | None = None,
         torque_representation: str = "raw",
+        frame_codec: str = "jpeg",
         show_progress: bool = True,
     ):
         super().__init__(output_dir)
@@ -113,6 +120,12 @@ class SimPouringRunner(BaseRunner):
         self.video_fps = float(self.env_kwargs.get("control_hz", 10.0))
         self.show_progress = show_progress
         self.torque_representation = check_torque_representation(torque_representation)
+        if frame_codec not in FRAME_CODECS:
+            raise ValueError(f"SimPouringRunner frame_codec must be one of "
+                             f"{sorted(FRAME_CODECS)}, found {frame_codec!r}")
+        make_codec = FRAME_CODECS[frame_codec]
+        self.frame_codec = make_codec() if make_codec else None
+        self.rgb_keys = [spec.key for spec in self.specs if spec.type == "rgb"]
 
     # -- observation handling -----------------------------------------------------------
     def _policy_obs(self, trials: list[_Trial], device: torch.device) -> dict[str, torch.Tensor]:
@@ -132,7 +145,12 @@ class SimPouringRunner(BaseRunner):
         return obs
 
     def _observe(self, obs: dict[str, Any]) -> dict[str, Any]:
-        """The observation as the policy was trained on it (raw or residual torque)."""
+        """The observation as the policy was trained on it: frames through the storage
+        codec, raw or residual torque."""
+        if self.frame_codec is not None:
+            codec = self.frame_codec
+            obs = {**obs, **{k: np.asarray(codec.decode(codec.encode(obs[k])))
+                             for k in self.rgb_keys}}
         if self.torque_representation == "raw":
             return obs
         torque = torque_observation(obs["robot_state"], obs["joint_torque"],

@@ -100,6 +100,20 @@ def test_failure_labels_on_snapshots():
     assert tracker.failure_mode == "grasp_failure"  # the first label stays the mode
 
 
+def test_setting_a_held_container_down_is_not_a_lost_grasp():
+    """On the table but still in both fingers (the expert sets the filled target down
+    before letting go): no grasp failure however long the gripper stays closed."""
+    tracker = SubtaskTracker()
+    closed = np.array([0.0, 1.0])
+    tracker.update(state(t=0.0, right_holds_target=True, right_grips_target=True,
+                         gripper_cmd=closed))
+    tracker.update(state(t=2.0, right_grips_target=True, gripper_cmd=closed))
+    assert not tracker.failures["grasp_failure"]
+    tracker.update(state(t=2.2, gripper_cmd=closed))  # out of the fingers: lost
+    tracker.update(state(t=2.8, gripper_cmd=closed))
+    assert tracker.failures["grasp_failure"]
+
+
 def test_pouring_progress_is_not_stagnation():
     tracker = SubtaskTracker(SubtaskThresholds(stagnation_time=1.0))
     for k in range(30):  # arms still, but grains keep arriving in the target

@@ -397,6 +397,7 @@ class PouringEnv:
         m, d = self.model, self.data
         ncon = d.ncon
         result = {"left_holds_source": False, "right_holds_target": False,
+                  "left_grips_source": False, "right_grips_target": False,
                   "container_force": self._peak_container_force}
         if ncon == 0:
             return result
@@ -416,6 +417,7 @@ class PouringEnv:
                             | ((bodies[:, 1] == f) & (bodies[:, 0] == b))))
                 for f in self.finger_bodies[arm]
             ]
+            result[f"{arm}_grips_{obj}"] = all(touching)
             result[f"{arm}_holds_{obj}"] = all(touching) and not on_table[obj]
         return result
 
@@ -441,6 +443,8 @@ class PouringEnv:
             container_force=contacts["container_force"],
             arm_q=self.data.qpos[self.arm_qpos].copy(),
             home_q=self.home_q,
+            right_grips_target=contacts["right_grips_target"],
+            left_grips_source=contacts["left_grips_source"],
         )
 
     def object_state(self) -> np.ndarray:

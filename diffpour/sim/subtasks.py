@@ -43,6 +43,9 @@ class SceneState:
     container_force: float  # normal force between source and target [N]
     arm_q: np.ndarray  # (14,)
     home_q: np.ndarray  # (14,)
+    # Both fingers touch the container (held or being set down on the table).
+    right_grips_target: bool = False
+    left_grips_source: bool = False
 
 
 @dataclass
@@ -117,10 +120,13 @@ class SubtaskTracker:
         th = self.thresholds
         failed = False
         holds = {"left": s.left_holds_source, "right": s.right_holds_target}
+        grips = {"left": s.left_grips_source, "right": s.right_grips_target}
         for i, arm in enumerate(("left", "right")):
             closed = s.gripper_cmd[i] > 0.5
             if holds[arm]:
                 self._held[arm] = True
+                self._lost_since[arm] = None
+            elif grips[arm]:  # set down on the table, still in the fingers: not lost
                 self._lost_since[arm] = None
             elif self._held[arm] and closed:
                 # Dropped while the gripper is still closed (a brief contact flicker is not).

@@ -148,7 +148,7 @@ def test_policy_returns_current_joints_when_it_predicts_zero_offset():
         torch.testing.assert_close(out["action"], expected[:, 2:8])
 
 
-def test_policy_overfits_relative_targets_and_returns_absolute_ones():
+def test_policy_overfits_relative_targets_and_returns_absolute_ones(overfit):
     policy = make_policy("relative")
     g = seeded(1)
     state = torch.rand(4, 3, 16, generator=g) * 2 - 1
@@ -161,14 +161,7 @@ def test_policy_overfits_relative_targets_and_returns_absolute_ones():
     policy.set_normalizer(normalizer)
     batch = {"obs": {"robot_state": state.repeat(8, 1, 1), "joint_torque": torque.repeat(8, 1, 1)},
              "action": action.repeat(8, 1, 1)}
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=1e-6)
-    losses = []
-    for _ in range(120):
-        loss = policy.compute_loss(batch)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        losses.append(loss.item())
+    losses = overfit(policy, batch, 120)
     start, end = np.mean(losses[:10]), np.mean(losses[-20:])
     assert end < start / 5, (start, end)
     pred = policy.eval().predict_action(batch["obs"], generator=seeded(0))["action_pred"]

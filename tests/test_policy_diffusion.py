@@ -226,7 +226,7 @@ def test_loss_trains_encoder_and_unet_and_honours_the_mask(prediction_type):
         policy.compute_loss({**batch, "loss_mask": torch.ones(3, 7)})
 
 
-def test_policy_overfits_a_few_fixed_windows():
+def test_policy_overfits_a_few_fixed_windows(overfit):
     # Low-dim observations and sample prediction keep this within a few CPU seconds; the
     # image path and the other prediction types are covered by the tests above.
     torch.manual_seed(0)
@@ -259,14 +259,7 @@ def test_policy_overfits_a_few_fixed_windows():
         "obs": {"robot_state": state.repeat(8, 1, 1), "joint_torque": torque.repeat(8, 1, 1)},
         "action": action.repeat(8, 1, 1),
     }
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=1e-6)
-    losses = []
-    for _ in range(150):
-        loss = policy.compute_loss(repeated)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        losses.append(loss.item())
+    losses = overfit(policy, repeated, 150)
     start, end = sum(losses[:10]) / 10, sum(losses[-20:]) / 20
     assert end < start / 10, (start, end)
 

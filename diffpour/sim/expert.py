@@ -169,12 +169,14 @@ class ScriptedExpert:
         """Largest joint step from the current command to ``q``, in units of the limit."""
         return float(np.max(np.abs(q - self.q_cmd[arm]) / self.max_joint_step))
 
+    def _step_towards(self, arm: str, q: np.ndarray) -> None:
+        """Commands ``q``; a step over the speed limit is scaled down as a whole (clipping
+        joints one by one would break the elbow's null-space motion)."""
+        self.q_cmd[arm] = self.q_cmd[arm] + (q - self.q_cmd[arm]) / max(
+            1.0, self._speed_excess(arm, q))
+
     def _goto_pose(self, arm: str, pos: np.ndarray, rot: np.ndarray) -> None:
-        """One step towards the pose; a step over the speed limit is scaled down as a whole
-        (clipping joints one by one would break the elbow's null-space motion)."""
-        q = self._solve(arm, pos, rot, self.q_cmd[arm])
-        excess = self._speed_excess(arm, q)
-        self.q_cmd[arm] = self.q_cmd[arm] + (q - self.q_cmd[arm]) / max(1.0, excess)
+        self._step_towards(arm, self._solve(arm, pos, rot, self.q_cmd[arm]))
 
     def _follow(self, arm: str, path: np.ndarray) -> Iterator:
         """Commands a joint path (one sample per planned control step), slowed down where a
@@ -195,8 +197,7 @@ class ScriptedExpert:
                 if excess <= 1.0:
                     break
                 u_next = u + (u_next - u) / excess
-            q = at(u_next)
-            self.q_cmd[arm] += (q - self.q_cmd[arm]) / max(1.0, self._speed_excess(arm, q))
+            self._step_towards(arm, at(u_next))
             u = u_next
             yield
 

@@ -108,6 +108,7 @@ training:
   lr_warmup_steps: 500
   num_epochs: 3000
   max_epochs_per_run: null  # stop (with a checkpoint) after this many epochs; rerun to resume
+  max_train_minutes: null  # stop (with a checkpoint) once the training epochs took this long
   gradient_accumulate_every: 1
   max_grad_norm: null     # gradient clipping by global norm when set
   use_ema: true
@@ -130,6 +131,9 @@ logging:
   group: null
 
 checkpoint:
+  # Keep checkpoints/snapshot_min=MMMM.ckpt each time the training time crosses a multiple
+  # of this many minutes (null: none): the points of a learning curve.
+  snapshot_every_minutes: null
   topk:
     monitor_key: train_loss
     mode: min

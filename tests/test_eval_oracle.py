@@ -266,6 +266,14 @@ def test_oracle_through_the_runner_replays_the_demonstration(demo, direct, tmp_p
     oracle, trial = run_oracle(demo, tmp_path, horizon=8, n_latency=0, max_steps=n,
                                shape_meta=CAMERA_META)
     assert_runner_matches(oracle, trial, direct, n_latency=0)
+    # The grasp trace: the expert closes each gripper centred on its container (the open jaw
+    # clears the target's wall by 10 mm a side), before pushing it away.
+    for arm in ("right", "left"):
+        grasp = trial["grasp"][arm]
+        assert grasp["close_step"] is not None, arm
+        assert grasp["axis_distance_at_close"] < 0.01, (arm, grasp)
+        assert grasp["shift_at_close"] < 0.01, (arm, grasp)
+    assert trial["grasp"]["right"]["close_step"] < trial["grasp"]["left"]["close_step"]
     # What the runner shows the policy at t is the training window of t (recorded obs,
     # first frame repeated before the episode), images as the policy normalizes them.
     normalizer = oracle.dataset.get_normalizer()

@@ -75,7 +75,10 @@ def test_split_run_ends_where_the_straight_run_ends(tmp_path, dataset_path, dete
     first_half = _train(dataset_path, tmp_path / "split", "training.max_epochs_per_run=2")
     assert first_half["counters"]["epoch"] == 2
     resumed = _train(dataset_path, tmp_path / "split")
-    assert resumed["counters"] == straight["counters"] == {"epoch": 4, "global_step": 12}
+    for counters in (resumed["counters"], straight["counters"]):
+        assert (counters["epoch"], counters["global_step"]) == (4, 12)
+    # Training time adds up over the resume.
+    assert resumed["counters"]["train_seconds"] > first_half["counters"]["train_seconds"] > 0
 
     for part in ("model", "ema_model"):
         assert straight[part].keys() == resumed[part].keys()
@@ -85,6 +88,25 @@ def test_split_run_ends_where_the_straight_run_ends(tmp_path, dataset_path, dete
     assert straight["topk"]["entries"] == resumed["topk"]["entries"]
     # The JSON log holds one history, identical to the straight run's.
     assert _losses(tmp_path / "split") == _losses(tmp_path / "straight")
+
+
+def test_training_time_budget_stops_the_run_and_snapshots_mark_the_minutes(
+    tmp_path, dataset_path, deterministic
+):
+    # Budgets far below one epoch's time: one epoch runs, then the budget is spent.
+    state = _train(dataset_path, tmp_path / "budget", "training.max_train_minutes=1e-6",
+                   "checkpoint.snapshot_every_minutes=1e-6")
+    assert state["counters"]["epoch"] == 1
+    assert state["counters"]["train_seconds"] > 0
+    snapshots = sorted((tmp_path / "budget" / "checkpoints").glob("snapshot_min=*.ckpt"))
+    assert [p.name for p in snapshots] == ["snapshot_min=0000.ckpt"]
+    assert load_checkpoint(snapshots[0]).state["counters"]["epoch"] == 1
+    logged = [json.loads(line) for line in (tmp_path / "budget" / LOG_FILE).read_text()
+              .splitlines()]
+    assert logged[-1]["train_minutes"] == pytest.approx(state["counters"]["train_seconds"] / 60)
+    # Resuming a run whose budget is spent trains no further.
+    again = _train(dataset_path, tmp_path / "budget", "training.max_train_minutes=1e-6")
+    assert again["counters"]["epoch"] == 1
 
 
 def _start_training(dataset_path, run_dir, env):

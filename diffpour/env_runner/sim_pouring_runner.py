@@ -32,6 +32,8 @@ from diffpour.dataset.pouring_image_dataset import frames_to_tensor
 from diffpour.dataset.shape_meta import parse_shape_meta
 from diffpour.env_runner.base_runner import BaseRunner
 from diffpour.env_runner.env_workers import EnvWorkerPool
+from diffpour.env_runner.grasp_diagnostics import GraspTrace
+from diffpour.env_runner.grasp_diagnostics import summarize as summarize_grasps
 from diffpour.env_runner.subtask_report import (
     SUBTASKS,
     failure_mode_counts,
@@ -62,6 +64,7 @@ class _Trial:
     frames: list[np.ndarray] = field(default_factory=list)
     last_info: dict[str, Any] = field(default_factory=dict)
     last_target: np.ndarray | None = None
+    grasp: GraspTrace = field(default_factory=GraspTrace)
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
@@ -182,6 +185,7 @@ class SimPouringRunner(BaseRunner):
             "steps": trial.steps,
             "inference_latency_s": trial.latencies_s,
             "grains": info.get("grains", {}),
+            "grasp": trial.grasp.as_dict(),
         }
 
     # -- main loop ---------------------------------------------------------------------
@@ -229,6 +233,9 @@ class SimPouringRunner(BaseRunner):
                 reports = pool.execute(chunks, {w: active[w].record for w in workers})
                 for w, report in reports.items():
                     trial = active[w]
+                    stepped = zip(report.observations, report.infos, strict=True)
+                    for k, (o, info) in enumerate(stepped):
+                        trial.grasp.update(trial.steps + k, o["robot_state"][14:16], info)
                     trial.steps += len(report.observations)
                     trial.history.extend(self._observe(o) for o in report.observations)
                     trial.frames.extend(report.frames)
@@ -262,6 +269,7 @@ class SimPouringRunner(BaseRunner):
             "n_trials": len(results),
             "subtask_counts": counts,
             "failure_modes": failure_mode_counts(results),
+            "grasp": summarize_grasps(r["grasp"] for r in results),
             "metrics": log,
             "trials": results,
         }

@@ -24,11 +24,11 @@ def make_sim_pouring_dataset(
 
     A store that already holds ``n_demonstrations`` is used as is; a partial one (an
     interrupted collection) is completed. ``render_size`` defaults to the camera shape in
-    ``shape_meta``.
+    ``shape_meta``; without camera keys the store holds no frames.
     """
     meta = to_plain(shape_meta)
+    rgb = [v["shape"] for v in meta["obs"].values() if v.get("type") == "rgb"]
     if render_size is None:
-        rgb = [v["shape"] for v in meta["obs"].values() if v.get("type") == "rgb"]
         render_size = tuple(rgb[0][1:3]) if rgb else (240, 320)
     collect_demonstrations(
         output=dataset_path,
@@ -36,5 +36,7 @@ def make_sim_pouring_dataset(
         seed_offset=int(collect_seed_offset),
         n_workers=int(collect_workers),
         render_size=tuple(int(v) for v in render_size),
+        # A policy without cameras needs no frames: none are rendered or stored.
+        env_kwargs=None if rgb else {"cameras": ()},
     )
     return PouringImageDataset(dataset_path=dataset_path, shape_meta=meta, **dataset_kwargs)

@@ -290,6 +290,7 @@ class PouringEnv:
             self._physics_step()
         self.data.time = 0.0
         self._peak_container_force = 0.0
+        self._start_xy = {k: self.container_pose(k)[0][:2] for k in self.body}
         self.step_count = 0
         self.phase = -1
         self.tracker.reset()
@@ -500,7 +501,27 @@ class PouringEnv:
             "fill_mass": self.fill_mass,
             "holds": {"left": s.left_holds_source, "right": s.right_holds_target},
             "container_force": s.container_force,
+            "approach": self.approach_state(),
         }
+
+    def approach_state(self) -> dict:
+        """Per arm, where its TCP is relative to the container it grasps, and how far that
+        container has been pushed since the reset: what decides whether a grasp can close.
+
+        ``axis_distance``: horizontal distance from the TCP to the container's axis [m] (the
+        open jaw clears the target's wall by 10 mm on each side when centred); ``height``:
+        TCP above the container's bottom [m]; ``shift``: horizontal displacement [m].
+        """
+        out = {}
+        for arm, name in (("left", "source"), ("right", "target")):
+            tcp, _ = self.tcp_pose(arm)
+            pos, _ = self.container_pose(name)
+            out[arm] = {
+                "axis_distance": float(np.linalg.norm(tcp[:2] - pos[:2])),
+                "height": float(tcp[2] - pos[2]),
+                "shift": float(np.linalg.norm(pos[:2] - self._start_xy[name])),
+            }
+        return out
 
     # -- rendering -----------------------------------------------------------------------
     def render(self, camera: str | None = None) -> np.ndarray:

@@ -136,6 +136,8 @@ def evaluate(eval_cfg: DictConfig, overrides: list[str]) -> dict[str, Any]:
         "checkpoint": str(checkpoint_path.resolve()),
         "epoch": counters.get("epoch"),
         "global_step": counters.get("global_step"),
+        "train_minutes": (counters["train_seconds"] / 60.0 if "train_seconds" in counters
+                          else None),
         "use_ema": bool(eval_cfg.use_ema),
         "task": cfg.task.name,
         "obs": cfg.obs.name,

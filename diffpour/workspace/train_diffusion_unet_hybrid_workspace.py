@@ -8,6 +8,7 @@ import math
 import os
 import random
 import secrets
+import time
 import warnings
 from typing import Any
 
@@ -85,13 +86,15 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         self.topk = TopKCheckpointManager(None, topk.monitor_key, mode=topk.mode, k=topk.k)
         self.epoch = 0
         self.global_step = 0
+        self.train_seconds = 0.0  # wall time spent in training epochs, over every resume
 
     # ----------------------------------------------------------------- checkpoint state
     def state_dict(self) -> dict[str, Any]:
         state = {
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "counters": {"epoch": self.epoch, "global_step": self.global_step},
+            "counters": {"epoch": self.epoch, "global_step": self.global_step,
+                         "train_seconds": self.train_seconds},
             "topk": self.topk.state_dict(),
             "rng": capture_rng_state(),
         }
@@ -114,6 +117,7 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
             self.lr_scheduler.load_state_dict(state["lr_scheduler"])
         self.epoch = int(state["counters"]["epoch"])
         self.global_step = int(state["counters"]["global_step"])
+        self.train_seconds = float(state["counters"].get("train_seconds", 0.0))
         self.topk.load_state_dict(state["topk"])
         restore_rng_state(state["rng"])
 
@@ -280,11 +284,17 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         last_log: dict[str, Any] = {}
         epochs_this_run = 0
         max_epochs_per_run = cfg.training.max_epochs_per_run
+        max_minutes = cfg.training.get("max_train_minutes")
         try:
             with json_logger:
                 while self.epoch < cfg.training.num_epochs:
                     if max_epochs_per_run is not None and epochs_this_run >= max_epochs_per_run:
                         break
+                    if max_minutes is not None and self.train_seconds >= 60.0 * max_minutes:
+                        tqdm.tqdm.write(f"{self.output_dir}: training budget of {max_minutes} "
+                                        f"minutes spent ({self.train_seconds / 60:.1f})")
+                        break
+                    minutes_before = self.train_seconds / 60.0
                     last_log = self._train_epoch(
                         train_loader, val_loader, loader_generator, steps_per_epoch,
                         accumulate, env_runner, device, json_logger, wandb_run,
@@ -294,9 +304,11 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
                         self.epoch >= cfg.training.num_epochs
                         or (max_epochs_per_run is not None
                             and epochs_this_run >= max_epochs_per_run)
+                        or (max_minutes is not None and self.train_seconds >= 60.0 * max_minutes)
                     )
                     if self.epoch % cfg.training.checkpoint_every == 0 or stopping:
                         self._checkpoint(last_log)
+                    self._snapshot_if_due(minutes_before)
         finally:
             wandb_run.finish()
         return last_log
@@ -306,6 +318,7 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         env_runner, device, json_logger, wandb_run,
     ) -> dict[str, Any]:
         cfg = self.cfg
+        epoch_start = time.perf_counter()
         loader_generator.manual_seed(_epoch_seed(cfg.training.seed, self.epoch))
         self.model.train()
         losses = []
@@ -360,10 +373,24 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
             )
             step_log.update(self._val_chunk_errors(policy, val_loader, device))
         self.model.train()
+        self.train_seconds += time.perf_counter() - epoch_start
+        step_log["train_minutes"] = self.train_seconds / 60.0
         self._log(step_log, json_logger, wandb_run)
         self.global_step += 1
         self.epoch += 1
         return step_log
+
+    def _snapshot_if_due(self, minutes_before: float) -> None:
+        """Keep a copy of the checkpoint each time the training time crosses a multiple of
+        ``checkpoint.snapshot_every_minutes``: the points of a learning curve against
+        training minutes (``eval.py checkpoint=.../snapshot_min=0030.ckpt``)."""
+        every = self.cfg.checkpoint.get("snapshot_every_minutes")
+        if not every:
+            return
+        minutes = self.train_seconds / 60.0
+        if math.floor(minutes / every) > math.floor(minutes_before / every):
+            mark = int(math.floor(minutes / every) * every)
+            self.save_checkpoint(self.checkpoint_dir / f"snapshot_min={mark:04d}.ckpt")
 
     def _optimizer_step(self) -> None:
         max_norm = self.cfg.training.max_grad_norm

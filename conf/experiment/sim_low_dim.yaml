@@ -1,0 +1,55 @@
+# @package _global_
+# Low-dimensional policy in the simulator (obs=low_dim: joint state, raw torque and the
+# containers' poses; no cameras), sized for a 2-core CPU: the first rung of the study in
+# reports/study_sim_low_dim.md, which lists what each setting measured.
+#
+#   python train.py +experiment=sim_low_dim
+#   python eval.py checkpoint=outputs/.../checkpoints/latest.ckpt
+#
+# Training stops after training.max_train_minutes (resume continues to num_epochs); the
+# cosine schedule is sized by num_epochs, so keep the two consistent on another machine.
+defaults:
+  - override /task: sim_pouring
+  - override /obs: low_dim
+
+exp_name: sim_low_dim
+
+task:
+  dataset_path: data/sim_pouring_low_dim.zarr
+  dataset:
+    n_demonstrations: 100
+  env_runner:
+    n_trials: 20
+
+# Joint targets relative to the current joints: the early-episode knock-overs of absolute
+# targets went away in the issue's probe.
+action_representation: relative
+
+policy:
+  down_dims: [64, 128, 256]   # measured s/step on 2 cores: see the study report
+  num_inference_steps: 100
+  noise_scheduler:
+    prediction_type: sample
+
+dataloader:
+  batch_size: 256
+  num_workers: 0              # low-dim windows are cheap; a worker would take a core
+
+val_dataloader:
+  batch_size: 256
+  num_workers: 0
+
+optimizer:
+  lr: 3.0e-4
+
+training:
+  num_epochs: 60
+  max_train_minutes: 45
+  lr_warmup_steps: 300
+  val_every: 5
+  sample_every: 5
+  rollout_every: 100000       # rollouts cost training time here: evaluate with eval.py
+  checkpoint_every: 5
+
+checkpoint:
+  snapshot_every_minutes: 15

@@ -1,0 +1,41 @@
+"""The study's recipes compose and build their policies: sim_low_dim, and sim_image for every
+variant of the thesis's comparison (the sweep the README runs)."""
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+
+from diffpour.workspace.train_diffusion_unet_hybrid_workspace import build_policy
+
+REPO = Path(__file__).resolve().parents[1]
+COMPARISON = ("single_view", "multi_view", "multi_view_torque", "multi_view_residual_torque")
+
+
+def _compose(*overrides):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        return compose(config_name="train_diffusion_unet_hybrid", overrides=list(overrides))
+
+
+def test_sim_low_dim_sees_no_camera_and_predicts_relative_targets():
+    cfg = _compose("+experiment=sim_low_dim")
+    policy = build_policy(cfg)
+    assert policy.rgb_keys == []
+    assert set(policy.obs_shapes) == {"robot_state", "joint_torque", "object_state"}
+    assert policy.action_representation == "relative"
+    assert cfg.training.max_train_minutes is not None
+    assert cfg.task.name == "sim_pouring"
+
+
+@pytest.mark.parametrize("variant", COMPARISON)
+def test_sim_image_builds_every_variant_of_the_comparison(variant):
+    cfg = _compose("+experiment=sim_image", f"obs={variant}")
+    policy = build_policy(cfg)
+    cameras = ["camera_0"] if variant == "single_view" else ["camera_0", "camera_1", "camera_2"]
+    assert policy.rgb_keys == cameras
+    assert ("joint_torque" in policy.obs_shapes) == ("torque" in variant)
+    assert policy.obs_shapes["camera_0"] == (3, 96, 128)
+    # All four variants learn from the same store and differ only in what they observe.
+    assert cfg.task.dataset_path == _compose("+experiment=sim_image").task.dataset_path

@@ -124,3 +124,12 @@ def test_collection_refuses_to_append_to_a_store_it_did_not_collect(tmp_path):
     with pytest.raises(ValueError, match="did not collect"):
         collect_demonstrations(recorded, n_episodes=3, render_size=(24, 32), progress=False)
     assert ReplayBuffer.open(recorded).n_episodes == 2  # nothing was added
+
+
+def test_frames_are_rendered_for_camera_policies_and_for_stores_that_hold_them(store, tmp_path):
+    from diffpour.sim.dataset import _needs_frames
+
+    fresh = tmp_path / "fresh.zarr"
+    assert not _needs_frames(fresh, [])  # a camera-free policy's new store: no frames
+    assert _needs_frames(fresh, [[3, *SIZE]])
+    assert _needs_frames(store, [])  # topping up a store with frames keeps its keys

@@ -7,8 +7,20 @@ from collections.abc import Mapping
 from typing import Any
 
 from diffpour.common.config import to_plain
+from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.sim.collect import collect_demonstrations
+from diffpour.sim.pouring_env import CAMERAS
+
+
+def _needs_frames(dataset_path, rgb_shapes) -> bool:
+    """A policy without cameras needs no frames, unless the store it tops up holds them
+    (its episodes must keep the same keys)."""
+    if rgb_shapes:
+        return True
+    if not os.path.exists(dataset_path):
+        return False
+    return any(cam in ReplayBuffer.open(dataset_path) for cam in CAMERAS)
 
 
 def make_sim_pouring_dataset(
@@ -36,7 +48,6 @@ def make_sim_pouring_dataset(
         seed_offset=int(collect_seed_offset),
         n_workers=int(collect_workers),
         render_size=tuple(int(v) for v in render_size),
-        # A policy without cameras needs no frames: none are rendered or stored.
-        env_kwargs=None if rgb else {"cameras": ()},
+        env_kwargs=None if _needs_frames(dataset_path, rgb) else {"cameras": ()},
     )
     return PouringImageDataset(dataset_path=dataset_path, shape_meta=meta, **dataset_kwargs)

@@ -84,6 +84,21 @@ def test_n_trials_is_refused_for_an_offline_task(sweep_dir, tmp_path):
     assert "n_trials=3 applies to simulation rollouts" in proc.stderr
 
 
+def test_sampling_with_another_prediction_type_than_the_weights_learnt_is_refused(
+    sweep_dir, tmp_path
+):
+    checkpoint = _checkpoint(sweep_dir, VARIANTS[0])
+    proc = subprocess.run(
+        [sys.executable, "eval.py", f"checkpoint={checkpoint}", f"output_dir={tmp_path}",
+         "policy.noise_scheduler.prediction_type=sample"],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode != 0
+    assert "'prediction_type': 'epsilon'" in proc.stderr
+    assert "'prediction_type': 'sample'" in proc.stderr
+    assert not (tmp_path / "eval_log.json").exists()
+
+
 def test_sweep_evaluation_writes_one_row_per_variant(sweep_dir):
     # Sampling with DDIM in a few steps: the sampler is swapped at evaluation time.
     _run("eval.py", f"sweep_dir={sweep_dir}", "n_trials=1", "task.eval_runner.n_videos=0",

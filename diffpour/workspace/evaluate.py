@@ -89,6 +89,9 @@ def check_fits(trained_cfg: DictConfig, cfg: DictConfig, applied: list[str], sou
     # The weights predict actions in the representation they were trained with.
     trained["action_representation"] = trained_cfg.policy.get("action_representation", "absolute")
     requested["action_representation"] = cfg.policy.get("action_representation", "absolute")
+    # ... and regress the target of their prediction type (noise_scheduler=ddim brings its own).
+    trained["prediction_type"] = trained_cfg.policy.noise_scheduler.get("prediction_type")
+    requested["prediction_type"] = cfg.policy.noise_scheduler.get("prediction_type")
     if trained != requested:
         raise ValueError(
             f"{source} was trained with obs={trained_cfg.obs.name} on task "

@@ -23,6 +23,7 @@ from diffpour.common.checkpoint import (
     Checkpoint,
     CheckpointError,
     TopKCheckpointManager,
+    link_or_copy,
     load_checkpoint,
     remove_stale_tmp_files,
 )
@@ -283,35 +284,53 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
             tqdm.tqdm.write(f"{self.output_dir}: all {self.epoch} epochs are done already")
         last_log: dict[str, Any] = {}
         epochs_this_run = 0
-        max_epochs_per_run = cfg.training.max_epochs_per_run
-        max_minutes = cfg.training.get("max_train_minutes")
         try:
             with json_logger:
-                while self.epoch < cfg.training.num_epochs:
-                    if max_epochs_per_run is not None and epochs_this_run >= max_epochs_per_run:
-                        break
-                    if max_minutes is not None and self.train_seconds >= 60.0 * max_minutes:
-                        tqdm.tqdm.write(f"{self.output_dir}: training budget of {max_minutes} "
-                                        f"minutes spent ({self.train_seconds / 60:.1f})")
-                        break
+                while self._stop_reason(epochs_this_run) is None:
                     minutes_before = self.train_seconds / 60.0
                     last_log = self._train_epoch(
                         train_loader, val_loader, loader_generator, steps_per_epoch,
                         accumulate, env_runner, device, json_logger, wandb_run,
                     )
                     epochs_this_run += 1
-                    stopping = (
-                        self.epoch >= cfg.training.num_epochs
-                        or (max_epochs_per_run is not None
-                            and epochs_this_run >= max_epochs_per_run)
-                        or (max_minutes is not None and self.train_seconds >= 60.0 * max_minutes)
-                    )
-                    if self.epoch % cfg.training.checkpoint_every == 0 or stopping:
+                    snapshot = self._snapshot_due(minutes_before)
+                    stopping = self._stop_reason(epochs_this_run) is not None
+                    if self.epoch % cfg.training.checkpoint_every == 0 or stopping or snapshot:
                         self._checkpoint(last_log)
-                    self._snapshot_if_due(minutes_before)
+                    if snapshot:
+                        link_or_copy(self.latest_checkpoint_path, self.checkpoint_dir / snapshot)
         finally:
             wandb_run.finish()
+        if self._stop_reason(epochs_this_run) == "budget":
+            tqdm.tqdm.write(f"{self.output_dir}: training budget of "
+                            f"{cfg.training.max_train_minutes} minutes spent "
+                            f"({self.train_seconds / 60:.1f})")
         return last_log
+
+    def _stop_reason(self, epochs_this_run: int) -> str | None:
+        """Why training stops now ("done", "epochs_per_run", "budget"), or None."""
+        training = self.cfg.training
+        if self.epoch >= training.num_epochs:
+            return "done"
+        per_run = training.max_epochs_per_run
+        if per_run is not None and epochs_this_run >= per_run:
+            return "epochs_per_run"
+        minutes = training.get("max_train_minutes")
+        if minutes is not None and self.train_seconds >= 60.0 * minutes:
+            return "budget"
+        return None
+
+    def _snapshot_due(self, minutes_before: float) -> str | None:
+        """The snapshot file name when the last epoch carried the training time across a
+        multiple of ``checkpoint.snapshot_every_minutes`` (the points of a learning curve
+        against training minutes: ``snapshot_min=0030.ckpt``), else None."""
+        every = self.cfg.checkpoint.get("snapshot_every_minutes")
+        if not every:
+            return None
+        minutes = self.train_seconds / 60.0
+        if math.floor(minutes / every) <= math.floor(minutes_before / every):
+            return None
+        return f"snapshot_min={int(math.floor(minutes / every) * every):04d}.ckpt"
 
     def _train_epoch(
         self, train_loader, val_loader, loader_generator, steps_per_epoch, accumulate,
@@ -379,18 +398,6 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         self.global_step += 1
         self.epoch += 1
         return step_log
-
-    def _snapshot_if_due(self, minutes_before: float) -> None:
-        """Keep a copy of the checkpoint each time the training time crosses a multiple of
-        ``checkpoint.snapshot_every_minutes``: the points of a learning curve against
-        training minutes (``eval.py checkpoint=.../snapshot_min=0030.ckpt``)."""
-        every = self.cfg.checkpoint.get("snapshot_every_minutes")
-        if not every:
-            return
-        minutes = self.train_seconds / 60.0
-        if math.floor(minutes / every) > math.floor(minutes_before / every):
-            mark = int(math.floor(minutes / every) * every)
-            self.save_checkpoint(self.checkpoint_dir / f"snapshot_min={mark:04d}.ckpt")
 
     def _optimizer_step(self) -> None:
         max_norm = self.cfg.training.max_grad_norm

@@ -38,6 +38,7 @@ from diffpour.sim.scene import GRAIN_PARK_Z, SceneConfig, build_model  # noqa: E
 from diffpour.sim.subtasks import SceneState, SubtaskThresholds, SubtaskTracker  # noqa: E402
 
 ARMS = ("left", "right")
+GRASPED = (("left", "source"), ("right", "target"))  # each arm and the container it grasps
 CAMERAS = ("camera_0", "camera_1", "camera_2")
 FINGER_TRAVEL = 0.025  # [m] per finger, gripper command 1.0
 OBJECT_STATE_DIM = 14  # source pos(3) quat(4), target pos(3) quat(4)
@@ -411,7 +412,7 @@ class PouringEnv:
                            | ((geom[:, 1] == table) & (bodies[:, 0] == b))))
             for k, b in (("source", src), ("target", tgt))
         }
-        for arm, obj in (("left", "source"), ("right", "target")):
+        for arm, obj in GRASPED:
             b = self.body[obj]
             touching = [
                 bool(np.any(((bodies[:, 0] == f) & (bodies[:, 1] == b))
@@ -513,7 +514,7 @@ class PouringEnv:
         TCP above the container's bottom [m]; ``shift``: horizontal displacement [m].
         """
         out = {}
-        for arm, name in (("left", "source"), ("right", "target")):
+        for arm, name in GRASPED:
             tcp, _ = self.tcp_pose(arm)
             pos, _ = self.container_pose(name)
             out[arm] = {

@@ -80,7 +80,10 @@ def test_sweep_trains_checkpoints_and_resumes_every_variant(sweep):
         run_dir = _run_dir(sweep_dir, variant)
         assert first[variant].state["counters"]["epoch"] == 1
         latest = load_checkpoint(run_dir / "checkpoints" / "latest.ckpt")
-        assert latest.state["counters"] == {"epoch": 2, "global_step": 6}
+        counters = latest.state["counters"]
+        assert (counters["epoch"], counters["global_step"]) == (2, 6)
+        # Training time adds up over the resume: both halves ran.
+        assert counters["train_seconds"] > first[variant].state["counters"]["train_seconds"] > 0
 
         # The resolved config of the run, in the run directory and inside the checkpoint.
         for text in ((run_dir / "config.yaml").read_text(), latest.config_yaml):

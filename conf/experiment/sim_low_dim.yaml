@@ -32,18 +32,18 @@ policy:
     prediction_type: sample
 
 dataloader:
-  batch_size: 256
+  batch_size: 128             # row A of the study: 0.35 s per step on 2 cores
   num_workers: 0              # low-dim windows are cheap; a worker would take a core
 
 val_dataloader:
-  batch_size: 256
+  batch_size: 128
   num_workers: 0
 
 optimizer:
   lr: 3.0e-4
 
 training:
-  num_epochs: 60
+  num_epochs: 22              # with batch 128, the cosine schedule ends near the budget
   max_train_minutes: 45
   lr_warmup_steps: 300
   val_every: 5

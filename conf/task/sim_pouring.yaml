@@ -26,6 +26,9 @@ shape_meta:
     object_state:               # simulator ground truth: source, target pose [x y z qw qx qy qz]
       shape: [14]
       type: low_dim
+    ee_pose:                    # TCP pose per arm from the joints (derived, not stored)
+      shape: [18]
+      type: low_dim
   action:
     shape: [16]
     joint_dims: 14              # leading dims that are joint positions (as in robot_state)

@@ -75,7 +75,8 @@ class SequenceSampler:
         self.pad_before = int(pad_before)
         self.pad_after = int(pad_after)
         self.keys = list(replay_buffer.keys()) if keys is None else list(keys)
-        missing = [k for k in self.keys if k not in replay_buffer]
+        # A key may come only as an array computed from the store (a derived observation).
+        missing = [k for k in self.keys if k not in replay_buffer and k not in (arrays or {})]
         if missing:
             raise KeyError(f"sampler keys {missing} not in replay buffer {replay_buffer.keys()}")
         self.key_first_k = {k: min(int(v), sequence_length) for k, v in (key_first_k or {}).items()}

@@ -15,6 +15,7 @@ from diffpour.common.config import to_plain
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.common.sampler import SequenceSampler, downsample_mask, get_val_mask
 from diffpour.dataset.base_dataset import BaseImageDataset
+from diffpour.dataset.derived_obs import derived_observation, is_derived
 from diffpour.dataset.shape_meta import check_finite, parse_shape_meta, validate_against_shape_meta
 from diffpour.force.gravity import check_torque_representation, torque_observation
 from diffpour.model.common.action_representation import (
@@ -111,26 +112,30 @@ class PouringImageDataset(BaseImageDataset):
         on_disk = ReplayBuffer.open(self.dataset_path, mode="r")
         validate_against_shape_meta(on_disk, specs, self.action_shape, self.dataset_path)
         residual = torque_representation == "residual" and "joint_torque" in self.low_dim_keys
-        keys = self.rgb_keys + self.low_dim_keys + ["action"]
-        if residual and "robot_state" not in keys:
-            if "robot_state" not in on_disk:
+        derived = [k for k in self.low_dim_keys if is_derived(k) and k not in on_disk]
+        stored = [k for k in self.low_dim_keys if k not in derived]
+        keys = self.rgb_keys + stored + ["action"]
+        if (residual or derived) and STATE_KEY not in keys:
+            if STATE_KEY not in on_disk:
                 raise ValueError(
                     f"dataset {self.dataset_path}: torque_representation='residual' needs "
-                    f"'data/robot_state' (joint positions), which the store lacks"
+                    f"'data/{STATE_KEY}' (joint positions), which the store lacks"
                 )
-            keys.append("robot_state")
+            keys.append(STATE_KEY)
         if in_memory:
             self.replay_buffer = ReplayBuffer.copy_from_path(self.dataset_path, keys=keys)
         else:
             self.replay_buffer = on_disk
-        self._low_dim = {k: np.asarray(self.replay_buffer[k][:]) for k in self.low_dim_keys}
+        self._low_dim = {k: np.asarray(self.replay_buffer[k][:]) for k in stored}
         self._low_dim["action"] = np.asarray(self.replay_buffer["action"][:])
         check_finite(self.replay_buffer, list(self._low_dim), self.dataset_path, self._low_dim)
+        state = self._low_dim.get(STATE_KEY)
+        if state is None and (residual or derived):
+            state = np.asarray(self.replay_buffer[STATE_KEY][:])
+        for key in derived:
+            self._low_dim[key] = derived_observation(key, state)
         if residual:
             # tau_raw - tau_grav(q): what the held load and contacts add to the torque.
-            state = self._low_dim.get("robot_state")
-            if state is None:
-                state = np.asarray(self.replay_buffer["robot_state"][:])
             self._low_dim["joint_torque"] = torque_observation(
                 state, self._low_dim["joint_torque"], "residual"
             )

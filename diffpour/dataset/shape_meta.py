@@ -8,6 +8,9 @@ from typing import Any
 
 import numpy as np
 
+from diffpour.dataset.derived_obs import DERIVED_SHAPES, is_derived
+from diffpour.model.common.action_representation import STATE_KEY
+
 
 @dataclass(frozen=True)
 class ObsSpec:
@@ -50,6 +53,15 @@ def shape_problems(
     problems = []
     expected = [(s.key, s.shape, s.type) for s in specs] + [("action", action_shape, "low_dim")]
     for key, shape, kind in expected:
+        if is_derived(key) and key not in replay_buffer:
+            # Computed from the joint state on load (diffpour.dataset.derived_obs).
+            if tuple(shape) != DERIVED_SHAPES[key]:
+                problems.append(f"'{key}' is derived with shape {list(DERIVED_SHAPES[key])}, "
+                                f"shape_meta asks for {list(shape)}")
+            if STATE_KEY not in replay_buffer:
+                problems.append(f"'{key}' is derived from 'data/{STATE_KEY}', which the store "
+                                "lacks")
+            continue
         if key not in replay_buffer:
             problems.append(f"missing key 'data/{key}' ({kind}, expected shape {list(shape)})")
             continue

@@ -28,6 +28,7 @@ import torch
 import tqdm
 
 from diffpour.common.codecs import jpeg_codec
+from diffpour.dataset.derived_obs import derived_observation, is_derived
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
 from diffpour.dataset.shape_meta import parse_shape_meta
 from diffpour.env_runner.base_runner import BaseRunner
@@ -129,6 +130,7 @@ class SimPouringRunner(BaseRunner):
         make_codec = FRAME_CODECS[frame_codec]
         self.frame_codec = make_codec() if make_codec else None
         self.rgb_keys = [spec.key for spec in self.specs if spec.type == "rgb"]
+        self.derived_keys = [spec.key for spec in self.specs if is_derived(spec.key)]
 
     # -- observation handling -----------------------------------------------------------
     def _policy_obs(self, trials: list[_Trial], device: torch.device) -> dict[str, torch.Tensor]:
@@ -149,11 +151,14 @@ class SimPouringRunner(BaseRunner):
 
     def _observe(self, obs: dict[str, Any]) -> dict[str, Any]:
         """The observation as the policy was trained on it: frames through the storage
-        codec, raw or residual torque."""
+        codec, keys derived from the joint state, raw or residual torque."""
         if self.frame_codec is not None:
             codec = self.frame_codec
             obs = {**obs, **{k: np.asarray(codec.decode(codec.encode(obs[k])))
                              for k in self.rgb_keys}}
+        if self.derived_keys:
+            obs = {**obs, **{k: derived_observation(k, obs["robot_state"])
+                             for k in self.derived_keys}}
         if self.torque_representation == "raw":
             return obs
         torque = torque_observation(obs["robot_state"], obs["joint_torque"],

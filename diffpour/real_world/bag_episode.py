@@ -1,6 +1,5 @@
 """Turn one rosbag2 recording into one kuka_pouring episode (arrays on the target clock)."""
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -8,7 +7,6 @@ import numpy as np
 
 from diffpour.real_world.bag_reader import (
     FLOAT64,
-    FLOAT64_MULTI_ARRAY,
     JOINT_STATE,
     WRENCH_STAMPED,
     BagConfigError,
@@ -16,12 +14,19 @@ from diffpour.real_world.bag_reader import (
     BagFile,
     TopicSamples,
 )
-from diffpour.real_world.conversion_spec import ARM_JOINTS, ConversionSpec, GripperSpec
+from diffpour.real_world.conversion_spec import ConversionSpec, GripperSpec, JointTopics
 from diffpour.real_world.image_decode import IMAGE_MSGTYPES, decode_image
+from diffpour.real_world.joint_signals import (
+    COMMANDED_POSITION,
+    EXTERNAL_TORQUE,
+    MEASURED_POSITION,
+    MEASURED_TORQUE,
+    gather_joints,
+)
 from diffpour.real_world.sync import nearest_indices, previous_indices, target_clock
 
 GRIPPER_TYPES = (FLOAT64, JOINT_STATE)
-COMMANDED_TYPES = (JOINT_STATE, FLOAT64_MULTI_ARRAY)
+COMMANDED_TYPES = tuple(COMMANDED_POSITION)
 
 
 @dataclass
@@ -39,16 +44,22 @@ class Episode:
 
 def expected_topics(spec: ConversionSpec) -> list[tuple[str, str, tuple[str, ...]]]:
     """(topic, the config field naming it, accepted message types) of every required topic."""
-    expected = [(t, "joint_states.topics", (JOINT_STATE,)) for t in spec.joint_state_topics]
+    expected = _joint_topics(spec.joint_states, "joint_states.topics", tuple(MEASURED_POSITION))
     expected += [(t, f"cameras.{key}", IMAGE_MSGTYPES) for key, t in spec.cameras.items()]
     expected.append((spec.left_gripper.topic, "grippers.left.topic", GRIPPER_TYPES))
     expected.append((spec.right_gripper.topic, "grippers.right.topic", GRIPPER_TYPES))
     for side, topic in zip(("left", "right"), spec.wrench_topics, strict=False):
         expected.append((topic, f"wrench.{side}", (WRENCH_STAMPED,)))
-    expected += [(t, "external_torque.topics", (JOINT_STATE,)) for t in spec.external_torque_topics]
+    expected += _joint_topics(
+        spec.external_torque, "external_torque.topics", tuple(EXTERNAL_TORQUE)
+    )
     if spec.action_source == "commanded":
-        expected += [(t, "commanded.topics", COMMANDED_TYPES) for t in spec.commanded_topics]
+        expected += _joint_topics(spec.commanded, "commanded.topics", COMMANDED_TYPES)
     return expected
+
+
+def _joint_topics(source: JointTopics, key: str, accepted: tuple[str, ...]):
+    return [(topic, name, accepted) for name, topic in source.keyed(key)]
 
 
 def check_topics(bag: Path, topics: dict[str, str | None], spec: ConversionSpec) -> bool:
@@ -65,8 +76,8 @@ def check_topics(bag: Path, topics: dict[str, str | None], spec: ConversionSpec)
                 f"{key}: topic {topic} has type {topics[topic]}, expected one of {list(accepted)}"
             )
     use_commanded = spec.action_source == "commanded"
-    if spec.action_source == "auto" and spec.commanded_topics:
-        use_commanded = all(topics.get(topic) in COMMANDED_TYPES for topic in spec.commanded_topics)
+    if spec.action_source == "auto" and spec.commanded:
+        use_commanded = all(topics.get(topic) in COMMANDED_TYPES for topic in spec.commanded.topics)
     if problems:
         raise BagConfigError(
             f"bag {bag}: " + "; ".join(problems) + f". The bag has topics: {_listing(topics)}"
@@ -87,12 +98,12 @@ def read_episode(bag: Path, spec: ConversionSpec) -> Episode:
     with BagFile(bag) as bag_file:
         use_commanded = check_topics(bag, bag_file.topics, spec)
         lowdim_topics = [
-            *spec.joint_state_topics,
+            *spec.joint_states.topics,
             spec.left_gripper.topic,
             spec.right_gripper.topic,
             *spec.wrench_topics,
-            *spec.external_torque_topics,
-            *(spec.commanded_topics if use_commanded else ()),
+            *spec.external_torque.topics,
+            *(spec.commanded.topics if use_commanded else ()),
         ]
         samples = bag_file.read_topics([*lowdim_topics, *spec.cameras.values()])
         clocked = set(samples)
@@ -121,9 +132,12 @@ def _lowdim_fields(
     use_commanded: bool,
 ) -> dict[str, np.ndarray]:
     gap = spec.max_gap_s
-    joint_samples = [samples[t] for t in spec.joint_state_topics]
-    positions = _gather_joints(bag, "joint_states", joint_samples, spec, "position", ticks)
-    torques = _gather_joints(bag, "joint_states", joint_samples, spec, "effort", ticks)
+
+    def joints(source: JointTopics, key: str, fields: dict[str, str]) -> np.ndarray:
+        return gather_joints(bag, key, source, samples, spec, fields, ticks)
+
+    positions = joints(spec.joint_states, "joint_states.topics", MEASURED_POSITION)
+    torques = joints(spec.joint_states, "joint_states.topics", MEASURED_TORQUE)
     grippers = np.stack(
         [
             _gripper_values(bag, spec, gripper, samples[gripper.topic], ticks)
@@ -133,7 +147,7 @@ def _lowdim_fields(
     )
     robot_state = np.concatenate([positions, grippers], axis=1)
     if use_commanded:
-        commanded = _commanded_positions(bag, spec, samples, ticks)
+        commanded = joints(spec.commanded, "commanded.topics", COMMANDED_POSITION)
         action = np.concatenate([commanded, grippers], axis=1)
     else:
         # Without recorded commands the target of step t is where the robot is at t + 1.
@@ -152,57 +166,10 @@ def _lowdim_fields(
             for topic in spec.wrench_topics
         ]
         data["ee_wrench"] = np.concatenate(wrenches, axis=1).astype(np.float32)
-    if spec.external_torque_topics:
-        external = [samples[t] for t in spec.external_torque_topics]
-        data["external_torque"] = _gather_joints(
-            bag, "external_torque", external, spec, "effort", ticks
-        ).astype(np.float32)
+    if spec.external_torque:
+        external = joints(spec.external_torque, "external_torque.topics", EXTERNAL_TORQUE)
+        data["external_torque"] = external.astype(np.float32)
     return data
-
-
-def _gather_joints(
-    bag: Path,
-    role: str,
-    topic_samples: Sequence[TopicSamples],
-    spec: ConversionSpec,
-    field: str,
-    ticks: np.ndarray,
-) -> np.ndarray:
-    """Values of ``field`` for the 14 configured joints, found by name across the topics."""
-    names = spec.joint_names
-    columns: dict[str, tuple[TopicSamples, int]] = {}
-    for samples in topic_samples:
-        for column, name in enumerate(samples.names):
-            if name in names:
-                if name in columns:
-                    raise BagConfigError(
-                        f"bag {bag}: {role}: joint {name!r} is published on both "
-                        f"{columns[name][0].topic} and {samples.topic}"
-                    )
-                columns[name] = (samples, column)
-    missing = [name for name in names if name not in columns]
-    if missing:
-        found = {s.topic: list(s.names) for s in topic_samples}
-        raise BagConfigError(
-            f"bag {bag}: {role}: joint names {missing} not found. Expected left "
-            f"{list(spec.left_joint_names)} and right {list(spec.right_joint_names)}; "
-            f"found {found}"
-        )
-    out = np.empty((len(ticks), len(names)), dtype=np.float64)
-    for samples in topic_samples:
-        used = [(j, columns[n][1]) for j, n in enumerate(names) if columns[n][0] is samples]
-        if not used:
-            continue
-        values = samples.fields[field]
-        if values.shape[1] != len(samples.names):
-            raise BagContentError(
-                f"{samples.topic}: {field} has {values.shape[1]} values per message for "
-                f"{len(samples.names)} joint names"
-            )
-        rows = nearest_indices(samples.stamps, ticks, spec.max_gap_s, samples.topic)
-        for out_column, column in used:
-            out[:, out_column] = values[rows, column]
-    return out
 
 
 def _gripper_values(
@@ -233,30 +200,6 @@ def _gripper_values(
     values = raw[select(samples.stamps, ticks, gap, samples.topic)]
     span = spec.gripper_closed_value - spec.gripper_open_value
     return (values - spec.gripper_open_value) / span
-
-
-def _commanded_positions(
-    bag: Path, spec: ConversionSpec, samples: dict[str, TopicSamples], ticks: np.ndarray
-) -> np.ndarray:
-    topic_samples = [samples[t] for t in spec.commanded_topics]
-    if all(s.msgtype == JOINT_STATE for s in topic_samples):
-        return _gather_joints(bag, "commanded", topic_samples, spec, "position", ticks)
-    if not all(s.msgtype == FLOAT64_MULTI_ARRAY for s in topic_samples):
-        raise BagConfigError(
-            f"bag {bag}: commanded.topics: mix JointState and Float64MultiArray topics, found "
-            f"{[(s.topic, s.msgtype) for s in topic_samples]}"
-        )
-    width = 2 * ARM_JOINTS // len(topic_samples)
-    parts = []
-    for s in topic_samples:
-        values = s.fields["data"]
-        if len(topic_samples) > 2 or values.shape[1] != width:
-            raise BagConfigError(
-                f"bag {bag}: commanded.topics: {s.topic} carries {values.shape[1]} values; "
-                f"expected {2 * ARM_JOINTS} on one topic or {ARM_JOINTS} on each of two"
-            )
-        parts.append(values[nearest_indices(s.stamps, ticks, spec.max_gap_s, s.topic)])
-    return np.concatenate(parts, axis=1)
 
 
 def _camera_frames(

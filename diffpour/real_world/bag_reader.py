@@ -11,9 +11,10 @@ from pathlib import Path
 
 import numpy as np
 from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_typestore
 
+from diffpour.real_world.conversion_spec import BagConfigError
 from diffpour.real_world.image_decode import IMAGE_MSGTYPES
+from diffpour.real_world.ros_types import LBR_STATE, LBR_STATE_JOINT_FIELDS, typestore
 
 STORAGE_SUFFIXES = (".db3", ".mcap")
 _FINGERPRINT_SPAN = 1 << 20  # bytes hashed at the head and at the tail of each storage file
@@ -22,10 +23,6 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 FLOAT64 = "std_msgs/msg/Float64"
 FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
-
-
-class BagConfigError(ValueError):
-    """The conversion config does not match what a bag holds (topic, type, joint names)."""
 
 
 class BagContentError(ValueError):
@@ -144,6 +141,11 @@ class _TopicCollector:
             return {"data": np.array([msg.data], dtype=np.float64)}
         if self.msgtype == FLOAT64_MULTI_ARRAY:
             return {"data": np.asarray(msg.data, dtype=np.float64)}
+        if self.msgtype == LBR_STATE:
+            return {
+                name: np.asarray(getattr(msg, name), dtype=np.float64)
+                for name in LBR_STATE_JOINT_FIELDS
+            }
         if self.msgtype == WRENCH_STAMPED:
             force, torque = msg.wrench.force, msg.wrench.torque
             return {
@@ -187,8 +189,9 @@ class BagFile:
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
-        # Bags without embedded message definitions are read with the ROS 2 Humble types.
-        self._reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        # Bags without embedded message definitions are read with the ROS 2 Humble types
+        # and the lbr stack's LBRState.
+        self._reader = AnyReader([self.path], default_typestore=typestore())
 
     def __enter__(self) -> "BagFile":
         self._reader.open()

@@ -8,6 +8,7 @@ reported and skipped without touching what the dataset already holds.
 """
 
 import logging
+import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +16,7 @@ from pathlib import Path
 import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import MissingMandatoryValue
 from tqdm import tqdm
 
 from diffpour.common.replay_buffer import ReplayBuffer
@@ -66,7 +68,8 @@ def convert_bags(
         _settle_pending(buffer)
         done_ids = {record["id"] for record in buffer.attrs.get(CONVERTED_KEY, [])}
     summary = ConversionSummary(output=output)
-    bar = tqdm(bags, desc="convert bags", unit="bag", disable=not progress)
+    # disable=None: no bar where stderr is not a terminal (logs, pipes)
+    bar = tqdm(bags, desc="convert bags", unit="bag", disable=None if progress else True)
     for bag in bar:
         bar.set_postfix_str(bag.name)
         try:
@@ -105,7 +108,7 @@ def _check_same_rate(buffer: ReplayBuffer, output: Path, spec: ConversionSpec) -
     """Episodes of one dataset share one clock: refuse to append at another rate."""
     earlier = buffer.attrs.get(CONFIG_KEY) or {}
     if buffer.n_episodes and "rate_hz" in earlier and earlier["rate_hz"] != spec.rate_hz:
-        raise ValueError(
+        raise BagConfigError(
             f"dataset {output}: its episodes were converted at rate_hz={earlier['rate_hz']}, "
             f"this run uses rate_hz={spec.rate_hz}; use the same rate or another dataset"
         )
@@ -131,14 +134,14 @@ def _check_compatible(buffer: ReplayBuffer, output: Path, bag: Path, episode: Ep
         return
     have, new = set(buffer.keys()), set(episode.data)
     if have != new:
-        raise ValueError(
+        raise BagConfigError(
             f"dataset {output}: episodes hold {sorted(have)}, but bag {bag} converts to "
             f"{sorted(new)}; convert it with the same topics or into another dataset"
         )
     for key, values in episode.data.items():
         expected = tuple(buffer[key].shape[1:])
         if tuple(values.shape[1:]) != expected:
-            raise ValueError(
+            raise BagConfigError(
                 f"dataset {output}: {key} has per-step shape {expected}, but bag {bag} "
                 f"converts to {tuple(values.shape[1:])} (check image_size)"
             )
@@ -166,10 +169,22 @@ def _append(
 
 @hydra.main(config_path="../../conf", config_name="convert_bags", version_base=None)
 def main(cfg: DictConfig) -> None:
-    inputs = OmegaConf.to_container(cfg.input) if OmegaConf.is_list(cfg.input) else cfg.input
-    spec = ConversionSpec.from_config(cfg)
-    summary = convert_bags(inputs, cfg.output, spec)
+    try:
+        spec = ConversionSpec.from_config(cfg)
+        inputs = OmegaConf.to_container(cfg.input) if OmegaConf.is_list(cfg.input) else cfg.input
+        summary = convert_bags(inputs, cfg.output, spec)
+    except MissingMandatoryValue as err:
+        _exit_with(f"{err.full_key}: missing; give {err.full_key}=PATH on the command line")
+    except (ValueError, FileNotFoundError, FileExistsError) as err:
+        # A mistake in the config, the command line or the output dataset (BagConfigError,
+        # a store that is not a dataset): its message says what and where.
+        _exit_with(str(err))
     print(summary.report())
+
+
+def _exit_with(message: str) -> None:
+    print(f"convert_bags: error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ number. Rates jitter like real drivers; header stamps and bag record times diffe
 small transport delay.
 """
 
+import sqlite3
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import partial
@@ -15,11 +16,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.typesys import Stores, get_typestore
+
+from diffpour.real_world.ros_types import LBR_STATE, typestore
 
 ARM_JOINTS = 7
 LEFT_JOINT_NAMES = tuple(f"left_A{i}" for i in range(1, ARM_JOINTS + 1))
 RIGHT_JOINT_NAMES = tuple(f"right_A{i}" for i in range(1, ARM_JOINTS + 1))
+LBR_JOINT_NAMES = tuple(f"lbr_A{i}" for i in range(1, ARM_JOINTS + 1))  # each namespaced arm
+LBR_GRIPPER_JOINT = "gripper"  # the joint name of both namespaced grippers
+CONTROLLER_CLOCK_OFFSET_S = -1_600_000_000.0  # the KUKA controller's clock against ROS time
 DEFAULT_CAMERA_TOPICS = {
     "camera_0": "/camera_top/color/image_raw",
     "camera_1": "/camera_left/color/image_raw",
@@ -128,11 +133,13 @@ def write_synthetic_bag(
     commanded_rate_hz: float | None = 100.0,
     commanded_type: str = "joint_state",
     per_arm_joint_states: bool = False,
+    lbr_namespaces: bool = False,
     gripper_type: str = "float64",
     with_wrench: bool = True,
     external_torque: bool = False,
     drop: Mapping[str, Sequence[tuple[float, float]]] | None = None,
     frame_source: Callable[[int, int], np.ndarray] | None = None,
+    embed_definitions: bool = True,
     seed: int = 0,
 ) -> SyntheticBagTruth:
     """Write one recording to ``path`` and return the stamps of everything written.
@@ -145,6 +152,14 @@ def write_synthetic_bag(
     ``/lbr/external_torque`` (JointState effort). ``drop`` removes messages of a topic in
     time windows (seconds from the start) to create gaps. ``frame_source(camera_number,
     frame_index)`` returns RGB frames of ``image_shape`` instead of the marker frames.
+
+    ``lbr_namespaces``: two lbr_fri_ros2_stack arms under the namespaces left and right, each
+    with ``/<ns>/lbr/joint_states`` (names lbr_A1..lbr_A7 on both) and ``/<ns>/lbr/state``
+    (lbr_fri_idl/LBRState: measured and commanded positions, measured and external torque;
+    no header) in place of the commanded and external-torque topics; the grippers publish
+    JointState on ``/<ns>/gripper/joint_states`` with the same joint name on both.
+    ``embed_definitions=False`` writes an sqlite3 bag without message definitions, as ROS 2
+    Humble records them.
     """
     if storage not in _STORAGES:
         raise ValueError(f"storage: expected one of {sorted(_STORAGES)}, found {storage!r}")
@@ -157,9 +172,11 @@ def write_synthetic_bag(
             f"image_formats: expected {len(camera_topics)} of {IMAGE_FORMATS}, "
             f"found {list(image_formats)}"
         )
+    if not embed_definitions and storage != "sqlite3":
+        raise ValueError(f"embed_definitions=False: only for sqlite3 bags, found {storage!r}")
     rng = np.random.default_rng(seed)
-    typestore = get_typestore(Stores.ROS2_HUMBLE)
-    types = typestore.types
+    store = typestore()
+    types = store.types
     start_ns = int(round(start_time_s * 1e9))
     truth = SyntheticBagTruth(path=Path(path), start_ns=start_ns, camera_topics=camera_topics)
     drop = drop or {}
@@ -197,7 +214,23 @@ def write_synthetic_bag(
         return (stamp - start_ns) / 1e9
 
     names = LEFT_JOINT_NAMES + RIGHT_JOINT_NAMES
-    if per_arm_joint_states:
+    if lbr_namespaces:
+        for side, columns in (("left", slice(0, 7)), ("right", slice(7, 14))):
+            schedule(
+                f"/{side}/lbr/joint_states",
+                joint_rate_hz,
+                0.0015,
+                lambda s, i, c=columns: joint_state(
+                    s, LBR_JOINT_NAMES, joint_positions(seconds(s))[c], joint_efforts(seconds(s))[c]
+                ),
+            )
+            schedule(
+                f"/{side}/lbr/state",
+                joint_rate_hz,
+                0.0015,
+                lambda s, i, c=columns: _lbr_state(types, s, seconds(s), c),
+            )
+    elif per_arm_joint_states:
         for side, columns in (("left", slice(0, 7)), ("right", slice(7, 14))):
             schedule(
                 f"/{side}/joint_states",
@@ -219,6 +252,8 @@ def write_synthetic_bag(
                 s, names, joint_positions(seconds(s)), joint_efforts(seconds(s))
             ),
         )
+    # Namespaced arms carry their commanded positions and external torques in LBRState.
+    commanded_rate_hz = None if lbr_namespaces else commanded_rate_hz
     if commanded_rate_hz and commanded_type == "joint_state":
         schedule(
             "/lbr/command/joint_states",
@@ -240,7 +275,7 @@ def write_synthetic_bag(
         raise ValueError(
             f"commanded_type: expected joint_state or float64_multi_array, found {commanded_type!r}"
         )
-    if external_torque:
+    if external_torque and not lbr_namespaces:
         schedule(
             "/lbr/external_torque",
             joint_rate_hz,
@@ -253,14 +288,18 @@ def write_synthetic_bag(
                 data=float(gripper_commands(seconds(s))[k])
             )
         elif gripper_type == "joint_state":
-            make = lambda s, i, k=side_index, sd=side: joint_state(  # noqa: E731
-                s, [f"{sd}_gripper"], [gripper_commands(seconds(s))[k]]
+            name = LBR_GRIPPER_JOINT if lbr_namespaces else f"{side}_gripper"
+            make = lambda s, i, k=side_index, n=name: joint_state(  # noqa: E731
+                s, [n], [gripper_commands(seconds(s))[k]]
             )
         else:
             raise ValueError(
                 f"gripper_type: expected float64 or joint_state, found {gripper_type!r}"
             )
-        schedule(f"/{side}_gripper/command", gripper_rate_hz, 0.003, make)
+        gripper_topic = (
+            f"/{side}/gripper/joint_states" if lbr_namespaces else f"/{side}_gripper/command"
+        )
+        schedule(gripper_topic, gripper_rate_hz, 0.003, make)
         if with_wrench:
             schedule(
                 f"/{side}/wrench",
@@ -282,12 +321,49 @@ def write_synthetic_bag(
         for _, topic, _, (make, _) in messages:
             if topic not in connections:
                 msgtype = make(start_ns, 0).__msgtype__
-                connections[topic] = writer.add_connection(topic, msgtype, typestore=typestore)
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
         for record_time, topic, stamp, (make, index) in messages:
             connection = connections[topic]
             msg = make(stamp, index)
-            writer.write(connection, record_time, typestore.serialize_cdr(msg, msg.__msgtype__))
+            writer.write(connection, record_time, store.serialize_cdr(msg, msg.__msgtype__))
+    if not embed_definitions:
+        _drop_definitions(Path(path))
     return truth
+
+
+def _drop_definitions(bag: Path) -> None:
+    """Leave the message types of an sqlite3 bag undefined, as Humble's recorder does."""
+    with sqlite3.connect(bag / f"{bag.name}.db3") as db:
+        db.execute("DELETE FROM message_definitions")
+
+
+def _lbr_state(types, stamp: int, t: float, columns: slice):
+    """One arm's LBRState at ``t`` seconds; its time stamp is the controller's clock."""
+    controller_ns = stamp + int(CONTROLLER_CLOCK_OFFSET_S * 1e9)
+
+    def seven(values: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(values[columns], np.float64)
+
+    return types[LBR_STATE](
+        sample_time=0.005,
+        session_state=4,  # COMMANDING_ACTIVE
+        connection_quality=3,  # EXCELLENT
+        safety_state=0,
+        operation_mode=1,
+        drive_state=1,
+        client_command_mode=1,  # POSITION
+        overlay_type=1,
+        control_mode=0,
+        time_stamp_sec=controller_ns // 1_000_000_000,
+        time_stamp_nano_sec=controller_ns % 1_000_000_000,
+        measured_joint_position=seven(joint_positions(t)),
+        commanded_joint_position=seven(commanded_positions(t)),
+        measured_torque=seven(joint_efforts(t)),
+        commanded_torque=np.zeros(ARM_JOINTS),
+        external_torque=seven(-joint_efforts(t)),
+        ipo_joint_position=seven(commanded_positions(t)),
+        tracking_performance=1.0,
+    )
 
 
 def _wrench_msg(types, header, values: np.ndarray, side_index: int):

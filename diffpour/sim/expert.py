@@ -205,9 +205,9 @@ class ScriptedExpert:
         p = self.params
         return max(minimum, dist / p.speed, angle / p.turn_speed)
 
-    def _move(self, arm: str, pos: np.ndarray, rot: np.ndarray, phase: Phase) -> Iterator:
-        """A min-jerk Cartesian line to the pose, through the IK, at the expert's speed."""
-        self.phase = phase
+    def plan_line(self, arm: str, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+        """Joint path (one sample per control step) of a min-jerk Cartesian line from the
+        commanded pose to ``pos``, ``rot`` at the expert's speed, through the IK."""
         pos0, rot0 = self._tcp_cmd(arm)
         duration = self._duration(np.linalg.norm(pos - pos0), rotation_angle(rot0, rot))
         n = max(1, round(duration / self.dt))
@@ -215,7 +215,12 @@ class ScriptedExpert:
         for i in range(1, n + 1):
             s = min_jerk(i / n)
             path.append(self._solve(arm, pos0 + s * (pos - pos0), slerp(rot0, rot, s), path[-1]))
-        yield from self._follow(arm, np.array(path))
+        return np.array(path)
+
+    def _move(self, arm: str, pos: np.ndarray, rot: np.ndarray, phase: Phase) -> Iterator:
+        """A min-jerk Cartesian line to the pose, through the IK, at the expert's speed."""
+        self.phase = phase
+        yield from self._follow(arm, self.plan_line(arm, pos, rot))
 
     def _move_joints(self, arm: str, q_goal: np.ndarray, phase: Phase, duration: float) -> Iterator:
         self.phase = phase
@@ -261,14 +266,20 @@ class ScriptedExpert:
         pre = pos - self.params.pregrasp_distance * rot[:, 2] + np.array([0.0, 0.0, 0.03])
         return pos, rot, pre
 
-    def _reach_and_grasp(self, arm: str, name: str, reach: Phase, grasp: Phase) -> Iterator:
+    def reach_poses(self, arm: str, name: str
+                    ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """(grasp TCP position, rotation, (hover, stand-off) positions before it)."""
         pitch = self.params.left_pitch if arm == "left" else self.params.right_pitch
         pos, rot, pre = self._grasp_pose(arm, name, pitch)
         # Come from above the stand-off point: a straight line from home could sweep the
         # fingers through the container.
-        yield from self._move(arm, pre + np.array([0.0, 0.0, self.params.hover_height]), rot,
-                              reach)
-        yield from self._move(arm, pre, rot, reach)
+        hover = pre + np.array([0.0, 0.0, self.params.hover_height])
+        return pos, rot, (hover, pre)
+
+    def _reach_and_grasp(self, arm: str, name: str, reach: Phase, grasp: Phase) -> Iterator:
+        pos, rot, waypoints = self.reach_poses(arm, name)
+        for waypoint in waypoints:
+            yield from self._move(arm, waypoint, rot, reach)
         yield from self._move(arm, pos, rot, reach)
         yield from self._gripper(arm, 1.0, grasp, hold=0.5)
 

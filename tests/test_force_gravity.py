@@ -14,6 +14,7 @@ from diffpour.force.gravity import (
     residual_torque,
 )
 from diffpour.force.payload import estimate_held_mass, estimate_payload
+from diffpour.force.tool import Tool
 
 POSES = np.array([
     [0.3, 0.6, -0.2, -1.2, 0.4, 0.9, 0.1],
@@ -23,10 +24,25 @@ POSES = np.array([
 ])
 
 
-def hold_still(poses, load_mass=0.0, load_offset=(0.0, 0.0, 0.155), weld=False, steps=600):
-    """Servo the arm at each pose (with an optional load at the flange) until it settles;
-    returns the settled joint positions and the actuator torques (7 each)."""
+def arm_spec(tool=None):
+    """The simulated arm; ``tool``: a Tool mounted in place of its gripper (mass 0: none)."""
     spec = mujoco.MjSpec.from_file(str(ARM_XML))
+    if tool is not None:
+        spec.delete(spec.body("gripper"))
+        if tool.mass > 0:
+            inertia = tool.inertia if len(tool.inertia) == 6 else (*tool.inertia, 0, 0, 0)
+            spec.body("link_7").add_body(
+                name="tool", pos=(np.asarray(spec.site("flange").pos) + tool.com).tolist(),
+                mass=tool.mass, ipos=[0, 0, 0], fullinertia=list(inertia), explicitinertial=True)
+    return spec
+
+
+def hold_still(poses, load_mass=0.0, load_offset=(0.0, 0.0, 0.155), weld=False, steps=600,
+               tool=None):
+    """Servo the arm (with ``tool`` for its gripper, see arm_spec) at each pose, with an
+    optional load at the flange, until it settles; returns the settled joint positions and the
+    actuator torques (7 each)."""
+    spec = arm_spec(tool)
     flange = np.asarray(spec.site("flange").pos) + np.asarray(load_offset)
     if load_mass > 0 and not weld:
         spec.body("link_7").add_body(name="load", pos=flange.tolist(), mass=load_mass,
@@ -122,8 +138,47 @@ def test_dual_arm_payload_and_held_mass_entry_point():
     assert np.abs(residual_torque(state, torque, model)).max() < 0.05
 
 
-def test_inverse_dynamics_matches_a_moving_simulated_arm():
-    model = mujoco.MjModel.from_xml_path(str(ARM_XML))
+LAB_TOOL = Tool(mass=1.7, com=(0.01, -0.02, 0.09), inertia=(0.004, 0.005, 0.003),
+                tcp=(0.0, 0.0, 0.2))
+
+
+def test_a_lab_tool_or_a_bare_flange_replaces_the_simulator_gripper():
+    q, tau = hold_still(POSES, tool=LAB_TOOL)
+    assert np.abs(tau - ArmModel(tool=LAB_TOOL).gravity_torque(q)).max() < 0.05
+    assert np.abs(tau - ArmModel().gravity_torque(q)).max() > 0.5  # the wrong tool shows
+    q, tau = hold_still(POSES, tool=Tool(mass=0.0))
+    bare = ArmModel(tool=None)
+    assert np.abs(tau - bare.gravity_torque(q)).max() < 0.05
+    assert np.abs(tau - ArmModel().gravity_torque(q)).max() > 0.5
+    np.testing.assert_array_equal(bare.tcp_offset, 0.0)  # no TCP: a held mass is at the flange
+    # the dual-arm model carries each arm's own tool
+    model = DualArmModel(tools={"left": LAB_TOOL, "right": None})
+    state = np.concatenate([POSES[:2], POSES[2:4], np.zeros((2, 2))], axis=1)
+    np.testing.assert_allclose(model.gravity_torque(state)[:, :7],
+                               ArmModel(tool=LAB_TOOL).gravity_torque(POSES[:2]), atol=1e-12)
+    np.testing.assert_allclose(model.gravity_torque(state)[:, 7:],
+                               bare.gravity_torque(POSES[2:4]), atol=1e-12)
+
+
+def test_held_mass_is_estimated_at_the_tools_tcp():
+    mass = 0.5
+    q, tau = hold_still(POSES, load_mass=mass, load_offset=LAB_TOOL.tcp, tool=LAB_TOOL)
+    arm = ArmModel(tool=LAB_TOOL)
+    np.testing.assert_allclose(arm.tcp_offset, LAB_TOOL.tcp, atol=1e-12)
+    estimate = estimate_payload(tau - arm.gravity_torque(q), q, arm, mode="point")
+    np.testing.assert_allclose(estimate.mass, mass, rtol=0.01)
+    # the simulator's gripper in the model instead: its lighter weight reads as held mass
+    wrong = ArmModel()
+    assert np.abs(estimate_payload(tau - wrong.gravity_torque(q), q, wrong).mass - mass).min() > 0.1
+
+
+SPINNING_TOOL = Tool(mass=2.5, com=(0.03, 0.0, 0.12),
+                     inertia=(0.06, 0.08, 0.05, 0.01, -0.008, 0.005))
+
+
+@pytest.mark.parametrize("tool", [None, SPINNING_TOOL], ids=["sim_gripper", "lab_tool"])
+def test_inverse_dynamics_matches_a_moving_simulated_arm(tool):
+    model = arm_spec(tool).compile()
     # explicit servo damping: the default implicit integrator folds the servo's velocity gain
     # into the mass matrix, so the recorded torque would not be M qdd + bias exactly
     model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
@@ -140,15 +195,20 @@ def test_inverse_dynamics_matches_a_moving_simulated_arm():
     state = np.zeros((len(q), 14))
     state[:, :7], state[:, 7:] = q, POSES[1]
     t = np.arange(len(q)) * dt
-    full = default_model().inverse_dynamics(state, t)[:, :7]
-    grav = default_model().gravity_torque(state)[:, :7]
+    arms = default_model() if tool is None else DualArmModel(tools={"left": tool})
+    full = arms.inverse_dynamics(state, t)[:, :7]
+    grav = arms.gravity_torque(state)[:, :7]
     inner = slice(5, -5)  # finite differences are one-sided at the ends
     assert np.abs(tau - grav)[inner].max() > 5.0  # the motion is far from quasi-static
     # what is left is the joints' friction loss (0.1 Nm in the model)
     assert np.abs(tau - full)[inner].max() < 0.2
     torque = np.concatenate([tau, np.zeros_like(tau)], axis=1)
-    residual = residual_torque(state, torque, dynamics="inverse", timestamps=t)
+    residual = residual_torque(state, torque, arms, dynamics="inverse", timestamps=t)
     np.testing.assert_allclose(residual[:, :7], tau - full, atol=1e-9)
+    if tool is not None:  # its inertia matters: a point mass of the same weight misses it
+        point = DualArmModel(tools={"left": Tool(tool.mass, tool.com)})
+        missed = np.abs(tau - point.inverse_dynamics(state, t)[:, :7])[inner].max()
+        assert missed > 3 * np.abs(tau - full)[inner].max(), missed
 
 
 def test_bad_shapes_are_refused():

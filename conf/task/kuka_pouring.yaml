@@ -4,6 +4,14 @@ name: kuka_pouring
 dataset_path: data/kuka_pouring.zarr
 image_shape: [3, 240, 320]
 
+# The tool on each flange, for the gravity model of the residual torque
+# (obs=multi_view_residual_torque; README "Force analysis"): sim_gripper (the simulator's
+# 1.00 kg gripper), null (a bare flange, or a tool the recorded torque already excludes), or
+# {mass: KG, com: [X, Y, Z], inertia: [IXX, IYY, IZZ], tcp: [X, Y, Z]} in flange axes [m].
+tool:
+  left: sim_gripper
+  right: sim_gripper
+
 # Every observation key this task provides; the obs variant selects from them.
 shape_meta:
   obs:
@@ -44,6 +52,7 @@ dataset:
   rgb_dtype: uint8              # frames leave the loader as bytes (4x less to move); the policy maps them
   torque_representation: ${obs.torque_representation}
   action_representation: ${action_representation}
+  tool: ${task.tool}
 
 # Real data has no simulator: nothing to roll out during training.
 env_runner:

@@ -17,7 +17,8 @@ from diffpour.common.sampler import SequenceSampler, downsample_mask, get_val_ma
 from diffpour.dataset.base_dataset import BaseImageDataset
 from diffpour.dataset.derived_obs import derived_observation, is_derived
 from diffpour.dataset.shape_meta import check_finite, parse_shape_meta, validate_against_shape_meta
-from diffpour.force.gravity import check_torque_representation, torque_observation
+from diffpour.force.gravity import check_torque_representation, tool_model, torque_observation
+from diffpour.force.tool import parse_tools
 from diffpour.model.common.action_representation import (
     STATE_KEY,
     check_action_representation,
@@ -66,6 +67,9 @@ class PouringImageDataset(BaseImageDataset):
     ``action_representation="relative"``: samples still hold absolute actions (the policy
     converts), but ``get_normalizer()`` fits ``action`` on the relative chunks the policy
     trains on (see ``diffpour.model.common.action_representation``).
+
+    ``tool``: the tool on each flange for the gravity model of the residual torque,
+    ``{left: ..., right: ...}`` as in ``diffpour.force.tool`` (None: the simulator's grippers).
     """
 
     def __init__(
@@ -83,9 +87,11 @@ class PouringImageDataset(BaseImageDataset):
         torque_representation: str = "raw",
         rgb_dtype: str = "float32",
         action_representation: str = "absolute",
+        tool: Mapping[str, Any] | None = None,
     ):
         super().__init__()
         check_torque_representation(torque_representation, f"dataset {dataset_path}: ")
+        self.tool = None if tool is None else parse_tools(tool, f"dataset {dataset_path}: tool")
         self.relative_dims = check_action_representation(
             action_representation, shape_meta, f"dataset {dataset_path}: "
         )
@@ -137,7 +143,7 @@ class PouringImageDataset(BaseImageDataset):
         if residual:
             # tau_raw - tau_grav(q): what the held load and contacts add to the torque.
             self._low_dim["joint_torque"] = torque_observation(
-                state, self._low_dim["joint_torque"], "residual"
+                state, self._low_dim["joint_torque"], "residual", tool_model(self.tool)
             )
 
         n_episodes = self.replay_buffer.n_episodes

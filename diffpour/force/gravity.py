@@ -7,8 +7,10 @@ gravity torque tau_grav(q) leaves a residual that shows the load and the interac
     tau_res = tau_raw - tau_grav(q)
 
 The model is ``diffpour/sim/assets/iiwa7.xml`` (one arm with its gripper, base upright). The
-dual-arm arrays follow the dataset schema: robot_state = left q1..q7, right q1..q7, left
-gripper, right gripper (0 open .. 1 closed); joint_torque = left tau1..tau7, right tau1..tau7.
+tool on each flange is the simulator's gripper unless another is given (``diffpour.force.tool``:
+a bare flange, or a lab's tool by mass, centre of mass and inertia). The dual-arm arrays follow
+the dataset schema: robot_state = left q1..q7, right q1..q7, left gripper, right gripper (0 open
+.. 1 closed); joint_torque = left tau1..tau7, right tau1..tau7.
 
 ``residual_torque(robot_state, joint_torque)`` is the entry point the dataset uses for
 ``torque_representation="residual"``.
@@ -24,6 +26,7 @@ import mujoco
 import numpy as np
 
 from diffpour.force.arms import ARMS, N_ARM_JOINTS, arm_joint_slice, gripper_column
+from diffpour.force.tool import SIM_GRIPPER, Tool, ToolSetting
 
 ARM_XML = Path(__file__).resolve().parents[1] / "sim" / "assets" / "iiwa7.xml"
 ARM_JOINT_NAMES = tuple(f"A{k}" for k in range(1, N_ARM_JOINTS + 1))
@@ -31,6 +34,7 @@ FINGER_JOINT_NAMES = ("finger_left", "finger_right")
 FLANGE_SITE = "flange"
 TCP_SITE = "tcp"
 FLANGE_BODY = "link_7"
+SIM_GRIPPER_BODY = "gripper"
 
 
 @dataclass(frozen=True)
@@ -60,28 +64,28 @@ def _as_batch(x: np.ndarray, width: int, name: str) -> tuple[np.ndarray, bool]:
 
 
 class ArmModel:
-    """One iiwa 7 (+ gripper): gravity torque, inverse dynamics, point Jacobians.
+    """One iiwa 7 with its tool: gravity torque, inverse dynamics, point Jacobians.
 
-    ``payload`` adds a point mass at the flange (e.g. a held container); ``base_quat`` (w, x,
-    y, z) is the orientation of the arm's base in the world, for arms not mounted upright.
+    ``tool`` is the simulator's gripper (default), None (bare flange) or a
+    :class:`~diffpour.force.tool.Tool`; ``payload`` adds a point mass at the flange (e.g. a
+    held container); ``base_quat`` (w, x, y, z) is the orientation of the arm's base in the
+    world, for arms not mounted upright.
     """
 
     def __init__(self, xml_path: str | Path | None = None, payload: Payload | None = None,
-                 base_quat=(1.0, 0.0, 0.0, 0.0)):
+                 base_quat=(1.0, 0.0, 0.0, 0.0), tool: ToolSetting = SIM_GRIPPER):
         self.xml_path = Path(xml_path) if xml_path is not None else ARM_XML
         if not self.xml_path.is_file():
             raise FileNotFoundError(f"arm model {self.xml_path} does not exist")
+        if tool is not None and tool != SIM_GRIPPER and not isinstance(tool, Tool):
+            raise ValueError(f"tool: expected {SIM_GRIPPER!r}, None or a Tool, found {tool!r}")
         spec = mujoco.MjSpec.from_file(str(self.xml_path))
+        self.tool = tool
         self.payload = payload
+        if tool != SIM_GRIPPER:
+            self._replace_gripper(spec, tool)
         if payload is not None and payload.mass > 0:
-            flange = spec.site(FLANGE_SITE)
-            if flange is None:
-                raise ValueError(f"{self.xml_path} has no site {FLANGE_SITE!r} for the payload")
-            pos = np.asarray(flange.pos, dtype=np.float64) + np.asarray(payload.offset)
-            spec.body(FLANGE_BODY).add_body(
-                name="payload", pos=pos.tolist(), mass=float(payload.mass),
-                ipos=[0.0, 0.0, 0.0], iquat=[1.0, 0.0, 0.0, 0.0], inertia=[1e-7, 1e-7, 1e-7],
-                explicitinertial=True)
+            self._attach(spec, "payload", payload.mass, payload.offset)
         self.model = spec.compile()
         # The model's own gravity compensation and constraints (joint friction, the finger
         # coupling) are servo details of the simulator, not rigid-body dynamics.
@@ -103,6 +107,36 @@ class ArmModel:
              if self._has_joint(n)], dtype=np.float64)
         self.flange_site = self.model.site(FLANGE_SITE).id
         self.tcp_offset = self._tcp_offset()
+
+    def _flange_pos(self, spec: mujoco.MjSpec) -> np.ndarray:
+        flange = spec.site(FLANGE_SITE)
+        if flange is None:
+            raise ValueError(f"{self.xml_path} has no site {FLANGE_SITE!r} to attach a body to")
+        return np.asarray(flange.pos, dtype=np.float64)
+
+    def _attach(self, spec: mujoco.MjSpec, name: str, mass: float, com, inertia=None) -> None:
+        """A rigid body of ``mass`` with its centre of mass ``com`` [m] from the flange
+        (flange axes); ``inertia`` 3x3 about the centre of mass (None: a point mass)."""
+        if inertia is None:
+            inertia = np.eye(3) * 1e-7  # MuJoCo wants a positive inertia; too small to matter
+        i = np.asarray(inertia, dtype=np.float64)
+        spec.body(FLANGE_BODY).add_body(
+            name=name, pos=(self._flange_pos(spec) + np.asarray(com)).tolist(), mass=float(mass),
+            ipos=[0.0, 0.0, 0.0], iquat=[1.0, 0.0, 0.0, 0.0],
+            fullinertia=[i[0, 0], i[1, 1], i[2, 2], i[0, 1], i[0, 2], i[1, 2]],
+            explicitinertial=True)
+
+    def _replace_gripper(self, spec: mujoco.MjSpec, tool: Tool | None) -> None:
+        """Take the simulator's gripper off the flange and put ``tool`` (None: nothing) on."""
+        gripper = spec.body(SIM_GRIPPER_BODY)
+        if gripper is not None:
+            spec.delete(gripper)  # with its fingers, their joints, actuator and TCP site
+        if tool is None:
+            return
+        if tool.mass > 0:
+            self._attach(spec, "tool", tool.mass, tool.com, tool.inertia_matrix())
+        tcp = self._flange_pos(spec) + np.asarray(tool.tcp, dtype=np.float64)
+        spec.body(FLANGE_BODY).add_site(name=TCP_SITE, pos=tcp.tolist())
 
     def _has_joint(self, name: str) -> bool:
         return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name) >= 0
@@ -188,17 +222,21 @@ class ArmModel:
 
 
 class DualArmModel:
-    """The two arms of the workcell, each an :class:`ArmModel` (both upright by default)."""
+    """The two arms of the workcell, each an :class:`ArmModel` (both upright by default, each
+    with the simulator's gripper unless ``tools`` says otherwise)."""
 
     def __init__(self, xml_path: str | Path | None = None,
-                 payloads: dict[str, Payload] | None = None, base_quats: dict | None = None):
+                 payloads: dict[str, Payload] | None = None, base_quats: dict | None = None,
+                 tools: dict[str, ToolSetting] | None = None):
         payloads = payloads or {}
         base_quats = base_quats or {}
-        unknown = sorted((set(payloads) | set(base_quats)) - set(ARMS))
+        tools = tools or {}
+        unknown = sorted((set(payloads) | set(base_quats) | set(tools)) - set(ARMS))
         if unknown:
             raise ValueError(f"unknown arms {unknown}; expected {ARMS}")
         self.arms = {arm: ArmModel(xml_path, payloads.get(arm),
-                                   base_quats.get(arm, (1.0, 0.0, 0.0, 0.0)))
+                                   base_quats.get(arm, (1.0, 0.0, 0.0, 0.0)),
+                                   tools.get(arm, SIM_GRIPPER))
                      for arm in ARMS}
 
     def gravity_torque(self, robot_state: np.ndarray) -> np.ndarray:
@@ -248,6 +286,19 @@ def default_model() -> DualArmModel:
     return DualArmModel()
 
 
+def tool_model(tools: dict[str, ToolSetting] | None) -> DualArmModel:
+    """The dual-arm model with ``tools`` per arm (built once per distinct setting); None or
+    the simulator's gripper on both arms is :func:`default_model`."""
+    tools = tools or {}
+    key = tuple(tools.get(arm, SIM_GRIPPER) for arm in ARMS)
+    return default_model() if key == (SIM_GRIPPER,) * len(ARMS) else _tool_model(key)
+
+
+@lru_cache(maxsize=8)
+def _tool_model(key: tuple[ToolSetting, ...]) -> DualArmModel:
+    return DualArmModel(tools=dict(zip(ARMS, key, strict=True)))
+
+
 def residual_torque(robot_state: np.ndarray, joint_torque: np.ndarray,
                     model: DualArmModel | None = None, dynamics: str = "gravity",
                     timestamps: np.ndarray | None = None) -> np.ndarray:
@@ -292,17 +343,18 @@ def check_torque_representation(representation: str, where: str = "") -> str:
 
 
 def torque_observation(robot_state: np.ndarray, joint_torque: np.ndarray,
-                       representation: str) -> np.ndarray:
+                       representation: str, model: DualArmModel | None = None) -> np.ndarray:
     """The torque a policy observes: ``raw`` as measured, or ``residual`` (τ − τ_grav(q)).
 
     Takes one step ((16,), (14,)) or many ((T, 16), (T, 14)). The dataset, the simulated
     rollouts and the policy server all go through here, so a policy sees the same
-    representation in training and at run time.
+    representation in training and at run time. ``model``: the arms' gravity model (default
+    :func:`default_model`, the simulator's grippers; see :func:`tool_model`).
     """
     check_torque_representation(representation)
     if representation == "raw":
         return np.asarray(joint_torque)
     single = np.ndim(joint_torque) == 1
     state = np.atleast_2d(robot_state)
-    residual = residual_torque(state, np.atleast_2d(joint_torque))
+    residual = residual_torque(state, np.atleast_2d(joint_torque), model)
     return residual[0] if single else residual

@@ -115,8 +115,10 @@ def estimate_held_mass(robot_state: np.ndarray, joint_torque: np.ndarray, arm: s
                        model: DualArmModel | None = None, timestamps: np.ndarray | None = None,
                        unloaded: np.ndarray | None = None, **kwargs) -> PayloadEstimate:
     """Payload of one arm straight from dataset arrays: robot_state (T, 16), joint_torque
-    (T, 14). With ``timestamps`` and an ``unloaded`` mask (steps where the arm holds nothing,
-    e.g. before the grasp) a speed-proportional torque is fitted there and removed first
+    (T, 14). ``model``: the arms with their tools (default the simulator's grippers;
+    ``gravity.tool_model(tools)`` for a lab's), whose TCP is the default mass point. With
+    ``timestamps`` and an ``unloaded`` mask (steps where the arm holds nothing, e.g. before the
+    grasp) a speed-proportional torque is fitted there and removed first
     (:func:`fit_velocity_torque`). Other keyword arguments go to :func:`estimate_payload`."""
     model = model or default_model()
     state = np.asarray(robot_state, dtype=np.float64)

@@ -1,5 +1,11 @@
 # Simulated dual-arm pouring (MuJoCo, diffpour/sim): the default task. Its demonstrations
 # come from the scripted expert; the store is generated on first use when missing.
+defaults:
+  # The robot's action safety filter, for the rollouts below (switched off there).
+  - /safety@env_runner.safety: iiwa7
+  - /safety@eval_runner.safety: iiwa7
+  - _self_
+
 name: sim_pouring
 
 dataset_path: data/sim_pouring.zarr
@@ -72,6 +78,8 @@ env_runner:
   num_inference_steps: null     # null: the policy's own (policy.num_inference_steps)
   env_kwargs:                   # PouringEnvConfig fields; cameras render at shape_meta's size
     terminate_on_failure: true
+  safety:                       # conf/safety/iiwa7.yaml; true: commands filtered as on the
+    enabled: false              # robot, interventions counted in rollout_log.json
 
 # eval.py: the same rollouts over the thesis's 20 trials, with videos of the first few.
 eval_runner:
@@ -90,3 +98,5 @@ eval_runner:
   n_videos: 3
   num_inference_steps: null
   env_kwargs: ${task.env_runner.env_kwargs}
+  safety:                       # as above; eval.py ... task.eval_runner.safety.enabled=true
+    enabled: false

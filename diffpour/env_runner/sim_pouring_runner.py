@@ -9,10 +9,16 @@ steps at the start of its chunk.
 Rendered frames go through the codec the training frames were stored with
 (``frame_codec``: JPEG, the collection's default), so the policy sees the same compression
 artefacts in rollouts as in training.
+
+With ``safety`` enabled (the robot's action filter, conf/safety/iiwa7.yaml, at the
+simulator's control rate), every executed target passes the filter first, as it would on the
+robot; its interventions are counted per trial and in all (``safety`` in rollout_log.json and
+eval_log.json). Off by default: the rollouts then command exactly what the policy predicts.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -27,6 +33,7 @@ import numpy as np
 import torch
 import tqdm
 
+from diffpour.common.action_safety import ActionSafetyConfig, ActionSafetyFilter, combine_reports
 from diffpour.common.codecs import jpeg_codec
 from diffpour.dataset.derived_obs import derived_observation, is_derived
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
@@ -66,6 +73,7 @@ class _Trial:
     last_info: dict[str, Any] = field(default_factory=dict)
     last_target: np.ndarray | None = None
     grasp: GraspTrace = field(default_factory=GraspTrace)
+    safety: ActionSafetyFilter | None = None
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
@@ -105,6 +113,7 @@ class SimPouringRunner(BaseRunner):
         torque_representation: str = "raw",
         frame_codec: str = "jpeg",
         show_progress: bool = True,
+        safety: dict | ActionSafetyConfig | None = None,
     ):
         super().__init__(output_dir)
         self.specs, _ = parse_shape_meta(shape_meta)
@@ -122,6 +131,10 @@ class SimPouringRunner(BaseRunner):
         if rgb:  # render at the size the policy takes, so no frame is resized per step
             self.env_kwargs.setdefault("image_size", tuple(rgb[0]))
         self.video_fps = float(self.env_kwargs.get("control_hz", 10.0))
+        safety = None if safety is None else ActionSafetyConfig.from_config(safety)
+        # The step limits are per period of the simulator's control rate.
+        self.safety = (dataclasses.replace(safety, control_hz=self.video_fps)
+                       if safety is not None and safety.enabled else None)
         self.show_progress = show_progress
         self.torque_representation = check_torque_representation(torque_representation)
         if frame_codec not in FRAME_CODECS:
@@ -171,6 +184,9 @@ class SimPouringRunner(BaseRunner):
             obs = self._observe(first[w])
             trial.history.extend([obs] * self.n_obs_steps)
             trial.last_target = np.asarray(obs["robot_state"], dtype=np.float32).copy()
+            if self.safety is not None:
+                trial.safety = ActionSafetyFilter(self.safety)
+                trial.safety.reset(obs["robot_state"])
             if trial.record:
                 trial.frames.append(np.concatenate([obs[k] for k in VIDEO_KEYS], axis=1))
 
@@ -191,6 +207,7 @@ class SimPouringRunner(BaseRunner):
             "inference_latency_s": trial.latencies_s,
             "grains": info.get("grains", {}),
             "grasp": trial.grasp.as_dict(),
+            **({"safety": trial.safety.report()} if trial.safety is not None else {}),
         }
 
     # -- main loop ---------------------------------------------------------------------
@@ -235,6 +252,9 @@ class SimPouringRunner(BaseRunner):
                     budget = self.max_steps - trial.steps
                     chunks[w] = chunk[:budget]
                     trial.last_target = action[row, -1]
+                    if trial.safety is not None:
+                        chunks[w] = trial.safety.filter_chunk(chunks[w])
+                        trial.last_target = trial.safety.last_target
                 reports = pool.execute(chunks, {w: active[w].record for w in workers})
                 for w, report in reports.items():
                     trial = active[w]
@@ -269,12 +289,18 @@ class SimPouringRunner(BaseRunner):
             np.mean([sum(r[name] for name in SUBTASKS) / len(SUBTASKS) for r in results])
         )
         log["test/inference_latency_median_s"] = float(np.median(latencies))
+        safety = combine_reports([r["safety"] for r in results if "safety" in r])
+        if safety:
+            log["test/safety_intervened_step_rate"] = (
+                safety["intervened_steps"] / max(1, safety["steps"])
+            )
         out_dir.mkdir(parents=True, exist_ok=True)
         summary = {
             "n_trials": len(results),
             "subtask_counts": counts,
             "failure_modes": failure_mode_counts(results),
             "grasp": summarize_grasps(r["grasp"] for r in results),
+            **({"safety": safety} if safety else {}),
             "metrics": log,
             "trials": results,
         }

@@ -3,7 +3,8 @@
 Image arrays are stored one frame per chunk with a JPEG codec; low-dimensional arrays are
 chunked along time with Blosc/zstd. ``register_codecs`` makes imagecodecs' numcodecs codecs
 (``imagecodecs_jpeg``, ``imagecodecs_jpeg2k``, ...) known to numcodecs so stores written by
-other tools (e.g. diffusion_policy's real-robot datasets) open.
+other tools (e.g. diffusion_policy's real-robot datasets) open. Outside diffpour, plain zarr
+reads a store after ``imagecodecs.numcodecs.register_codecs()``.
 
 Why JPEG (quality 90, libjpeg-turbo) for frames: on 240x320 crops of a photograph it
 stores ~27 kB/frame (12 % of the raw 230 kB, PSNR ~36 dB) and decodes in ~0.3 ms, where
@@ -15,14 +16,25 @@ come to ~3.6 GB instead of 31 GB raw (benchmarks/bench_dataloader.py).
 
 from __future__ import annotations
 
+import re
+
 import numcodecs
+import numcodecs.errors
 import numpy as np
+import zarr.errors
 from numcodecs.abc import Codec
 
 DEFAULT_JPEG_QUALITY = 90
 DEFAULT_LOW_DIM_CHUNK_BYTES = 2**20  # ~1 MiB of raw data per low-dim chunk
 
 _registered = False
+
+# What numcodecs (zarr format 2) and zarr (format 3) raise for a codec nobody registered.
+UNKNOWN_CODEC_ERRORS = (numcodecs.errors.UnknownCodecError, zarr.errors.UnknownCodecError)
+
+
+class MissingCodecError(ValueError):
+    """An array of a store is compressed with a codec this Python environment lacks."""
 
 
 def register_codecs() -> None:
@@ -34,6 +46,26 @@ def register_codecs() -> None:
 
     imagecodecs.numcodecs.register_codecs(verbose=False)
     _registered = True
+
+
+def unknown_codec_name(error: Exception) -> str:
+    """The codec an UNKNOWN_CODEC_ERRORS error is about (its message quotes it)."""
+    found = re.search(r"'([^']+)'", str(error))
+    return found.group(1) if found else str(error)
+
+
+def missing_codec_fix(codec: str) -> str:
+    """How to make ``codec`` known, for error messages."""
+    if codec.startswith("imagecodecs_"):
+        return (
+            "it comes with imagecodecs: install it (pip install imagecodecs; a newer one if "
+            "this one lacks the codec), then call imagecodecs.numcodecs.register_codecs() "
+            "before opening the store (diffpour does this itself)"
+        )
+    return (
+        "install the package that provides it and register it with numcodecs "
+        "(numcodecs.register_codec) before opening the store"
+    )
 
 
 def is_image_array(shape: tuple[int, ...], dtype: np.dtype) -> bool:

@@ -29,7 +29,15 @@ import zarr
 from tqdm import tqdm
 from zarr.storage import LocalStore, MemoryStore, ZipStore
 
-from diffpour.common.codecs import default_chunks, default_compressor, register_codecs
+from diffpour.common.codecs import (
+    UNKNOWN_CODEC_ERRORS,
+    MissingCodecError,
+    default_chunks,
+    default_compressor,
+    missing_codec_fix,
+    register_codecs,
+    unknown_codec_name,
+)
 
 _UNSET = object()
 _EPISODE_ENDS_CHUNK = 4096
@@ -185,6 +193,18 @@ class _EntryReader:
             self.zip.close()
 
 
+def _arrays_using(path: Path, codec: str) -> list[str]:
+    """The arrays of the store at ``path`` whose metadata names ``codec``."""
+    with _EntryReader(path) as reader:
+        return sorted(
+            key.rsplit("/", 1)[0]
+            for key in reader.keys()
+            if "/" in key  # an array's own metadata, not the root's (consolidated) listing
+            and key.rsplit("/", 1)[-1] in (".zarray", "zarr.json")
+            and f'"{codec}"' in reader.read(key).decode("utf-8", "replace")
+        )
+
+
 def _open_group(store, mode: str) -> zarr.Group:
     register_codecs()
     # Consolidated metadata may list keys a partial copy dropped: always read the tree.
@@ -209,6 +229,14 @@ class ReplayBuffer:
         self.read_only = read_only
         # Named in error messages: the directory, or what an in-memory copy was made from.
         self.where = path or (f"in-memory copy of {source}" if source else "in-memory store")
+        try:
+            self._bind()
+        except UNKNOWN_CODEC_ERRORS as err:
+            raise self._missing_codec(unknown_codec_name(err)) from None
+
+    def _bind(self) -> None:
+        """Find the data and meta arrays (parsing their metadata, codecs included)."""
+        root = self.root
         if "data" not in root or "meta" not in root or "episode_ends" not in root["meta"]:
             raise ValueError(
                 f"{self.where}: not a replay buffer (expected groups 'data' and 'meta' and the "
@@ -219,6 +247,14 @@ class ReplayBuffer:
         self._ends_array: zarr.Array = self._meta["episode_ends"]
         self._arrays: dict[str, zarr.Array] = {}
         self._refresh()
+
+    def _missing_codec(self, codec: str) -> MissingCodecError:
+        users = _arrays_using(Path(self.path), codec) if self.path else []
+        arrays = ", ".join(users) if users else "an array"
+        return MissingCodecError(
+            f"{self.where}: {arrays} is compressed with the codec {codec!r}, which numcodecs "
+            f"does not know in this Python environment; {missing_codec_fix(codec)}"
+        )
 
     # ------------------------------------------------------------------ construction
     @classmethod

@@ -66,7 +66,7 @@ def test_summary_of_a_diffpour_store(store):
     collection = info["attributes"]["sim_collection"]
     assert collection["tried"] == {"list_of": 12, "first": [1000, 1001, 1002]}
     assert collection["failures"] == {"1002": "spillage"}
-    assert collection["episode_fill"] == [{"mass": 0.2, "grains": 80}] * 3
+    assert collection["episode_fill"] == {"list_of": 3}
     assert info["attributes"]["phase_names"]["list_of"] == 8
     assert info["attributes"]["fps"] == 10.0
 

@@ -125,12 +125,15 @@ def _number(value: float) -> int | float:
 
 
 def _summary(value: Any) -> Any:
-    """An attribute as is when short; long lists shortened to a count and their first items."""
+    """An attribute as is when short; long lists shortened to a count and their first items,
+    lists of records (one per episode or bag) to a count."""
     if isinstance(value, Mapping):
         return {str(k): _summary(v) for k, v in value.items()}
+    records = isinstance(value, list) and any(isinstance(v, Mapping | list) for v in value)
+    if records:  # e.g. one record per episode
+        return {"list_of": len(value)}
     if isinstance(value, list) and len(value) > _SHOWN_ITEMS:
-        head = [v for v in value[:3] if not isinstance(v, Mapping | list)]
-        return {"list_of": len(value), "first": head} if head else {"list_of": len(value)}
+        return {"list_of": len(value), "first": value[:3]}
     if isinstance(value, list):
         return [_summary(v) for v in value]
     return value
@@ -201,8 +204,8 @@ def _format_range(item: Mapping[str, Any]) -> str:
         return ""
     if item["range"] is None:
         return "no finite values"
-    low, high = item["range"]
-    text = f"[{low:.4g}, {high:.4g}]"
+    low, high = (f"{v:.4g}" if abs(v) < 1e5 else f"{v:.1f}" for v in item["range"])
+    text = f"[{low}, {high}]"  # large values (times in s) in full
     if item["range_over"] != "all steps":
         text += f" over {item['range_over']}"
     if item["non_finite"]:

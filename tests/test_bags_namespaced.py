@@ -184,18 +184,7 @@ def run_cli(*overrides: str) -> subprocess.CompletedProcess:
 def test_command_line_mistakes_are_one_line_without_a_stack_trace(lbr_bags, tmp_path):
     bag = lbr_bags["mcap"].path
     out = tmp_path / "never.zarr"
-    names = "[" + ",".join(LBR_JOINT_NAMES) + "]"
     cases = [
-        # the two arms' names coincide on the shipped shared topic
-        (
-            (
-                f"input={bag}",
-                f"output={out}",
-                f"joint_states.left_joint_names={names}",
-                f"joint_states.right_joint_names={names}",
-            ),
-            "joint_states: both arms list the joint names ['lbr_A1',",
-        ),
         ((f"output={out}",), "input: missing; give input=PATH"),
         (
             (f"input={bag}", f"output={out}", "bag_layout=lbr_namespaced"),

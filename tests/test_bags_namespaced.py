@@ -151,6 +151,11 @@ def test_shared_topics_cannot_hold_the_same_names_twice(lbr_bags):
             "joint_states.topics.right: expected a topic name starting with '/', found "
             "'lbr/joint_states'",
         ),
+        (
+            {"external_torque.topics": {"left": "/left/lbr/state", "right": "/left/lbr/state"}},
+            "external_torque.topics: expected a different topic per arm, found /left/lbr/state "
+            "for both",
+        ),
         ({"rate_hz": "fast"}, "rate_hz: expected a number, found 'fast'"),
         ({"image_size": [240]}, "image_size: expected [height, width], found [240]"),
         ({"grippers.hold": "yes"}, "grippers.hold: expected true or false, found 'yes'"),

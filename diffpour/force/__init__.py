@@ -7,6 +7,7 @@
 - ``gravity``: gravity torque / inverse dynamics of the iiwa 7 (MuJoCo) and the residual torque
   ``residual_torque(robot_state, joint_torque)``.
 - ``payload``: held mass from the residual torque through the arm Jacobian.
+- ``tool``: the tool on each flange (the simulator's gripper, none, or a lab's) for the model.
 - ``ground_truth``, ``evaluation``: scores against a simulated dataset's ground truth;
   ``plots``: the figures; ``demo_data``: the notebook's dataset.
 """

@@ -126,6 +126,16 @@ class ConversionSpec:
                 "joint_states.topics={left: TOPIC, right: TOPIC} (the topic decides the arm), "
                 "or distinct names"
             )
+        for key, source in (
+            ("joint_states.topics", self.joint_states),
+            ("external_torque.topics", self.external_torque),
+            ("commanded.topics", self.commanded),
+        ):
+            if source.per_arm and source.topics[0] == source.topics[1]:
+                problems.append(
+                    f"{key}: expected a different topic per arm, found {source.topics[0]} for "
+                    "both (a topic both arms publish on is given as a list, with distinct names)"
+                )
         if not self.cameras:
             problems.append("cameras: expected at least one camera topic, found none")
         if len(self.wrench_topics) not in (0, 2):

@@ -16,8 +16,9 @@ from diffpour.common.checkpoint import CheckpointError, load_checkpoint
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset, frames_to_tensor
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
-from diffpour.real_world.policy_client import PolicyClient
+from diffpour.real_world.policy_client import PolicyClient, PolicyServerError
 from diffpour.real_world.policy_server import PolicyServer
+from diffpour.real_world.serve_policy import make_server, read_secret
 from diffpour.workspace.base_workspace import config_from_checkpoint
 from diffpour.workspace.config_util import apply_obs_variant
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
@@ -26,6 +27,7 @@ from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
+SECRET = "cli test secret, 16+ bytes"
 
 
 @pytest.fixture(scope="module")
@@ -88,9 +90,39 @@ def test_missing_checkpoint_is_named(tmp_path):
         PolicyServer.from_checkpoint(tmp_path / "nope.ckpt")
 
 
+def serve_config(path, *overrides):
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        return compose("serve_policy", overrides=[f"checkpoint={path}", "device=cpu",
+                                                  *overrides])
+
+
+def test_cli_config_refuses_a_public_host_without_a_secret(checkpoint, monkeypatch):
+    path, _ = checkpoint
+    monkeypatch.delenv("DIFFPOUR_POLICY_SECRET", raising=False)
+    with pytest.raises(ValueError, match="host='0.0.0.0' is not a loopback address"):
+        make_server(serve_config(path, "host=0.0.0.0"))
+    monkeypatch.setenv("DIFFPOUR_POLICY_SECRET", SECRET)
+    # Built, never started: nothing is bound.
+    assert make_server(serve_config(path, "host=0.0.0.0")).secret == SECRET.encode()
+
+
+def test_cli_secret_comes_from_the_environment_or_a_file(tmp_path, monkeypatch):
+    secret_file = tmp_path / "secret"
+    secret_file.write_text(SECRET + "\n")
+    monkeypatch.delenv("DIFFPOUR_POLICY_SECRET", raising=False)
+    assert read_secret(serve_config("x")) is None
+    assert read_secret(serve_config("x", f"secret_file={secret_file}")) == SECRET
+    with pytest.raises(ValueError, match=f"cannot read secret_file={tmp_path / 'none'}"):
+        read_secret(serve_config("x", f"secret_file={tmp_path / 'none'}"))
+    monkeypatch.setenv("DIFFPOUR_POLICY_SECRET", SECRET)
+    assert read_secret(serve_config("x")) == SECRET
+    with pytest.raises(ValueError, match="give the secret once"):
+        read_secret(serve_config("x", f"secret_file={secret_file}"))
+
+
 def test_cli_serves_on_an_ephemeral_port_and_stops_on_sigint(checkpoint, tmp_path):
     path, rb = checkpoint
-    env = dict(os.environ, HYDRA_FULL_ERROR="1")
+    env = dict(os.environ, HYDRA_FULL_ERROR="1", DIFFPOUR_POLICY_SECRET=SECRET)
     proc = subprocess.Popen(
         [sys.executable, "-m", "diffpour.real_world.serve_policy", f"checkpoint={path}",
          "port=0", "device=cpu", "seed=4", "num_inference_steps=2",
@@ -108,8 +140,11 @@ def test_cli_serves_on_an_ephemeral_port_and_stops_on_sigint(checkpoint, tmp_pat
             if line.startswith("policy server listening on "):
                 break
         assert lines and lines[-1].startswith("policy server listening on 127.0.0.1:"), lines
+        assert "shared secret" in lines[-1]
         port = int(lines[-1].split()[4].rsplit(":", 1)[1])
-        with PolicyClient("127.0.0.1", port, timeout=30.0) as client:
+        with pytest.raises(PolicyServerError, match="requires a shared secret"):
+            PolicyClient("127.0.0.1", port, timeout=30.0).hello()
+        with PolicyClient("127.0.0.1", port, timeout=30.0, secret=SECRET) as client:
             info = client.hello()
             assert info["num_inference_steps"] == 2
             first, reply = client.act(observation(rb, 0))

@@ -3,17 +3,13 @@
 import json
 import socket
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+from serve_helpers import CAMERAS, IMAGE_HW, step_obs, tiny_served_policy
 
-from diffpour.common.replay_buffer import ReplayBuffer
-from diffpour.dataset.pouring_image_dataset import PouringImageDataset, frames_to_tensor
-from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+from diffpour.dataset.pouring_image_dataset import frames_to_tensor
 from diffpour.real_world import wire
 from diffpour.real_world.policy_client import (
     PolicyClient,
@@ -21,42 +17,11 @@ from diffpour.real_world.policy_client import (
     PolicyServerError,
 )
 from diffpour.real_world.policy_server import PolicyServer
-from diffpour.workspace.config_util import apply_obs_variant
-from diffpour.workspace.train_diffusion_unet_hybrid_workspace import build_policy
-
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
-IMAGE_HW = (24, 32)
-CAMERAS = ("camera_0", "camera_1", "camera_2")
 
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
-    """(policy, shape_meta, replay buffer) of a tiny 3-camera + torque policy."""
-    store = write_synthetic_pouring_dataset(
-        tmp_path_factory.mktemp("serve") / "demo.zarr", n_episodes=2, episode_length=16,
-        image_shape=IMAGE_HW, seed=1,
-    )
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(
-            "train_diffusion_unet_hybrid",
-            overrides=[
-                "task=kuka_pouring", "+experiment=tiny", "obs=multi_view_torque",
-                f"task.dataset_path={store}",
-                f"task.image_shape=[3,{IMAGE_HW[0]},{IMAGE_HW[1]}]", "crop_shape=[20,28]",
-                "task.dataset.val_ratio=0.0", "policy.num_inference_steps=4",
-            ],
-        )
-    apply_obs_variant(cfg)
-    torch.manual_seed(0)
-    policy = build_policy(cfg)
-    dataset = PouringImageDataset(
-        store, cfg.shape_meta, horizon=cfg.horizon, n_obs_steps=cfg.n_obs_steps,
-        n_action_steps=cfg.n_action_steps,
-    )
-    policy.set_normalizer(dataset.get_normalizer())
-    policy.eval()
-    shape_meta = OmegaConf.to_container(cfg.shape_meta, resolve=True)
-    return policy, shape_meta, ReplayBuffer.open(store)
+    return tiny_served_policy(tmp_path_factory.mktemp("serve"))
 
 
 @pytest.fixture
@@ -64,13 +29,6 @@ def server(served):
     policy, shape_meta, _ = served
     with PolicyServer(policy, shape_meta, port=0, control_hz=10.0) as srv:
         yield srv
-
-
-def step_obs(rb, t: int) -> dict[str, np.ndarray]:
-    """Observation of step t as the robot side sends it (camera frames (H, W, 3) uint8)."""
-    obs = {key: np.asarray(rb[key][t]) for key in (*CAMERAS, "robot_state", "joint_torque")}
-    obs["timestamp"] = np.float64(rb["timestamp"][t])
-    return obs
 
 
 def direct_action(policy, steps: list[dict], seed: int) -> np.ndarray:

@@ -15,6 +15,13 @@ observation must not reach the robot late. The next call connects again and, if 
 when the server still holds it (``client.resumed`` tells). Error replies of the server
 raise :class:`PolicyServerError` with the server's code and message; the connection stays
 open unless the server marks the error fatal.
+
+With a shared ``secret`` every connection starts with the handshake of :mod:`.frame_auth`
+and every frame carries an HMAC tag. The client refuses a server that cannot prove it holds
+the same secret, or that runs without one: actions must come from the policy server only.
+
+:class:`~diffpour.real_world.safe_client.SafePolicyClient` adds the robot side's safety layer
+(action filter, watchdog) on top of this client.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from diffpour.real_world import wire
+from diffpour.real_world import frame_auth, wire
 
 
 class PolicyClientError(RuntimeError):
@@ -59,7 +66,10 @@ class PolicyClient:
         timeout: float = 5.0,
         connect_timeout: float | None = None,
         max_frame_bytes: int = wire.DEFAULT_MAX_FRAME_BYTES,
+        secret: str | bytes | None = None,
     ):
+        self._secret = None if secret is None else frame_auth.check_secret(secret)
+        self._auth: frame_auth.FrameAuth | None = None
         self.host = host
         self.port = int(port)
         self.timeout = float(timeout)
@@ -93,8 +103,33 @@ class PolicyClient:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.settimeout(self.timeout)
         self._sock = sock
+        if self._secret is not None:
+            self._authenticate()
         if self.session is not None:
             self._hello(resume=self.session)
+
+    def _authenticate(self) -> None:
+        """The handshake of :mod:`.frame_auth`: from here on every frame is tagged."""
+        nonce = frame_auth.new_nonce()
+        try:
+            reply = self._request("auth", {"client_nonce": nonce.hex()})
+        except PolicyServerError:  # e.g. a server without a secret: never talk to it
+            self._drop_connection()
+            raise
+        where = f"{self.host}:{self.port}"
+        try:
+            server_nonce = frame_auth.parse_nonce(reply.fields.get("server_nonce"), "server_nonce")
+        except ValueError as exc:
+            self._drop_connection()
+            raise PolicyConnectionError(f"bad 'auth' reply from {where}: {exc}") from None
+        auth = frame_auth.FrameAuth(self._secret, nonce, server_nonce, side="client")
+        if not auth.check_proof(reply.fields.get("proof")):
+            self._drop_connection()
+            raise PolicyConnectionError(
+                f"the server at {where} cannot prove it holds the shared secret: the two "
+                "sides were given different secrets (or it is not the policy server)"
+            )
+        self._auth = auth
 
     def close(self) -> None:
         """End the session on the server (best effort) and close the connection."""
@@ -111,6 +146,7 @@ class PolicyClient:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+        self._auth = None
 
     def __enter__(self) -> PolicyClient:
         return self
@@ -124,18 +160,22 @@ class PolicyClient:
         msg_type: str,
         fields: Mapping[str, Any] | None = None,
         arrays: Mapping[str, Any] | None = None,
+        timeout: float | None = None,
     ) -> wire.Message:
         self.connect()
         self._next_id += 1
         request_id = self._next_id
         where = f"{self.host}:{self.port}"
+        timeout = self.timeout if timeout is None else float(timeout)
+        sock, auth = self._sock, self._auth
         try:
-            wire.send_message(self._sock, msg_type, fields, arrays, request_id=request_id)
-            reply = wire.recv_message(self._sock, self.max_frame_bytes)
+            sock.settimeout(timeout)
+            wire.send_message(sock, msg_type, fields, arrays, request_id=request_id, auth=auth)
+            reply = wire.recv_message(sock, self.max_frame_bytes, auth=auth)
         except TimeoutError as exc:
             self._drop_connection()
             raise PolicyTimeoutError(
-                f"no reply from {where} to {msg_type!r} within {self.timeout} s"
+                f"no reply from {where} to {msg_type!r} within {timeout} s"
             ) from exc
         except wire.WireError as exc:
             self._drop_connection()
@@ -184,12 +224,14 @@ class PolicyClient:
         seed: int | None = None,
         num_inference_steps: int | None = None,
         return_action_pred: bool = False,
+        timeout: float | None = None,
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Send one observation step (or a history) and get the action chunk.
 
         Returns ``(actions (n_action_steps, Da) float32, info)``; ``info`` holds the
-        server's fields (``inference_ms``, ``server_ms``, ``obs_timestamp``, ...),
-        ``round_trip_ms`` measured here and ``action_pred`` when asked for.
+        server's fields (``inference_ms``, ``server_ms``, ``obs_timestamp``,
+        ``obs_out_of_range``, ...), ``round_trip_ms`` measured here and ``action_pred`` when
+        asked for. ``timeout`` replaces the client's own for this request.
         """
         if not isinstance(obs, Mapping):
             raise TypeError(f"obs must be a dict of arrays, found {type(obs).__name__}")
@@ -209,7 +251,7 @@ class PolicyClient:
         if return_action_pred:
             fields["return_action_pred"] = True
         began = time.perf_counter()
-        reply = self._request("act", fields, arrays)
+        reply = self._request("act", fields, arrays, timeout=timeout)
         round_trip_ms = (time.perf_counter() - began) * 1e3
         if "action" not in reply.arrays:
             raise PolicyConnectionError(f"reply to 'act' has no action array: {reply.fields}")

@@ -15,6 +15,8 @@ Requests (``type`` / ``fields`` / arrays) and replies:
            [+ ``action_pred`` (horizon, Da)], fields ``inference_ms``, ``server_ms``,
            ``obs_timestamp``, ...
 ``bye``    end the session; the server closes the connection.
+``auth``   ``{"client_nonce": hex}`` -> ``{"server_nonce", "proof"}``: the handshake of
+           :mod:`.frame_auth`, the first frame on a server with a shared ``secret``.
 
 Observation format (the camera / dataset layout, see ``describe()["obs_format"]``): an
 ``rgb`` key of shape_meta shape [C, H, W] is uint8 (H, W, C); a ``low_dim`` key of shape
@@ -25,13 +27,25 @@ An optional ``timestamp`` array (a scalar, or (T,) for a history) is echoed back
 ``obs_timestamp``; observations older than the last one are refused. Keys the policy does
 not use are ignored (listed in the reply).
 
+The reply to ``act`` also counts, per low-dim key, the values of the newest step beyond the
+range the policy's normalizer was fitted on by more than ``obs_range_margin`` (normalized
+units): ``obs_out_of_range``, what the robot side's watchdog holds position on.
+
 Every problem gets an ``error`` reply ``{"code", "message", "fatal"}``; only a fatal one
-(bad frame prefix, oversized or truncated frame) closes the connection. Other clients are
-never affected.
+(bad frame prefix, oversized or truncated frame, failed authentication, a session taken over
+by another connection) closes the connection. Other clients are never affected.
+
+Access: the server binds loopback by default. Any other address needs a shared ``secret``
+(every connection authenticates, every frame carries an HMAC tag: :mod:`.frame_auth`), or
+``insecure=True`` said explicitly. Sessions belong to one connection at a time: a request on a
+session holds the session's lock, so a reconnect that resumes it (a ``hello`` with its id from
+another connection) waits for the request in progress, and the connection it was taken from
+is refused from then on.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import select
 import socket
@@ -51,7 +65,7 @@ from diffpour.common.config import to_plain
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
 from diffpour.dataset.shape_meta import ObsSpec, parse_shape_meta
 from diffpour.force.gravity import check_torque_representation, torque_observation
-from diffpour.real_world import wire
+from diffpour.real_world import frame_auth, wire
 
 log = logging.getLogger(__name__)
 
@@ -59,15 +73,31 @@ DEFAULT_CONTROL_HZ = 10.0
 TIMESTAMP_KEY = "timestamp"
 POLL_S = 0.2
 MAX_SEED = 2**63 - 1
+# Before a peer has authenticated, only a small handshake frame is read from it.
+PRE_AUTH_MAX_FRAME_BYTES = 64 * 1024
+SESSION_REQUESTS = ("hello", "reset", "act", "bye")
 
 
 class RequestError(Exception):
-    """A request the server refuses; becomes an ``error`` reply, the connection stays."""
+    """A request the server refuses; becomes an ``error`` reply (``fatal``: and the
+    connection is closed)."""
 
-    def __init__(self, code: str, message: str):
+    def __init__(self, code: str, message: str, fatal: bool = False):
         super().__init__(message)
         self.code = code
         self.message = message
+        self.fatal = fatal
+
+
+def is_loopback(host: str) -> bool:
+    """Whether every address ``host`` stands for is a loopback one ('' and 0.0.0.0 are not)."""
+    if not host:
+        return False
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except socket.gaierror as exc:
+        raise ValueError(f"host {host!r} does not resolve: {exc}") from None
+    return all(ipaddress.ip_address(info[4][0].split("%")[0]).is_loopback for info in infos)
 
 
 # ---------------------------------------------------------------------- observations
@@ -187,6 +217,8 @@ class Session:
     owner: int | None = None
     last_used: float = field(default_factory=time.monotonic)
     generator: torch.Generator | None = None
+    # Held by every request on the session and by a change of owner (see the module doc).
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.reset()
@@ -225,7 +257,10 @@ class Session:
 
 
 class SessionStore:
-    """Sessions by id; detached ones stay ``ttl_s`` seconds so a reconnect can resume."""
+    """Sessions by id; detached ones stay ``ttl_s`` seconds so a reconnect can resume.
+
+    Lock order: a session's lock, then the store's lock (never the other way round).
+    """
 
     def __init__(
         self,
@@ -268,23 +303,32 @@ class SessionStore:
             return session
 
     def resume(self, session_id: str, owner: int) -> Session | None:
-        """Attach a known session to connection ``owner`` (taking it from another one)."""
+        """Attach a known session to connection ``owner`` (taking it from another one).
+
+        Waits for a request in progress on the session to finish first.
+        """
         with self._lock:
             session = self._sessions.get(session_id)
-            if session is not None:
-                session.owner = owner
-                session.last_used = time.monotonic()
-            return session
+        if session is None:
+            return None
+        with session.lock, self._lock:
+            if self._sessions.get(session_id) is not session:  # evicted or dropped meanwhile
+                return None
+            session.owner = owner
+            session.last_used = time.monotonic()
+        return session
 
     def detach(self, session: Session, owner: int) -> None:
-        with self._lock:
+        with session.lock, self._lock:
             if session.owner == owner:
                 session.owner = None
                 session.last_used = time.monotonic()
 
-    def drop(self, session: Session) -> None:
+    def drop(self, session: Session, owner: int) -> None:
+        """Forget ``session`` unless another connection has taken it over."""
         with self._lock:
-            self._sessions.pop(session.id, None)
+            if session.owner == owner:
+                self._sessions.pop(session.id, None)
 
 
 # ---------------------------------------------------------------------- policy loading
@@ -375,7 +419,26 @@ class PolicyServer:
         max_connections: int = 16,
         name: str | None = None,
         torque_representation: str = "raw",
+        secret: str | bytes | None = None,
+        insecure: bool = False,
+        auth_timeout_s: float = 5.0,
+        obs_range_margin: float | None = 1.0,
     ):
+        self.secret = None if secret is None else frame_auth.check_secret(secret)
+        if self.secret is None and not is_loopback(host):
+            if not insecure:
+                raise ValueError(
+                    f"host={host!r} is not a loopback address: anyone who reaches the port could "
+                    "command the robot. Give a shared secret (secret=..., or the "
+                    "DIFFPOUR_POLICY_SECRET environment variable for serve_policy), or, on a "
+                    "network you trust, insecure=true"
+                )
+            log.warning("serving on %r without a secret (insecure=true): anyone who reaches "
+                        "the port can command the robot", host)
+        if obs_range_margin is not None and not obs_range_margin >= 0:
+            raise ValueError(f"obs_range_margin must be >= 0 or None, found {obs_range_margin!r}")
+        self.obs_range_margin = obs_range_margin
+        self.auth_timeout_s = float(auth_timeout_s)
         self.torque_representation = check_torque_representation(torque_representation)
         self.policy = policy.eval()
         self.shape_meta = to_plain(shape_meta)
@@ -471,6 +534,8 @@ class PolicyServer:
             or None,
             "max_frame_bytes": self.max_frame_bytes,
             "device": str(self.device),
+            "authenticated": self.secret is not None,
+            "obs_range_margin": self.obs_range_margin,
         }
 
     # ------------------------------------------------------------------ lifecycle
@@ -569,29 +634,45 @@ class PolicyServer:
         conn.close()
 
     def _serve_connection(self, conn: socket.socket, conn_id: int, peer) -> None:
-        session = self.sessions.create(owner=conn_id)
         log.info("connection %d from %s:%d", conn_id, *peer[:2])
+        session = None  # created at the first (authenticated) request that needs one
         try:
+            auth = None
+            if self.secret is not None:
+                auth = self._authenticate(conn, conn_id)
+                if auth is None:
+                    return
+            # An authenticated peer must prove itself (a valid tag) within auth_timeout_s.
+            prove_by = time.monotonic() + self.auth_timeout_s if auth else None
             while not self._stop.is_set():
+                if prove_by is not None and time.monotonic() > prove_by:
+                    self._send_error(conn, None, "auth_timeout", "no authenticated frame within "
+                                     f"auth_timeout_s={self.auth_timeout_s}", True, auth)
+                    break
                 readable, _, _ = select.select([conn], [], [], POLL_S)
                 if not readable:
                     continue
-                conn.settimeout(self.frame_timeout_s)
+                conn.settimeout(self.frame_timeout_s if prove_by is None else self.auth_timeout_s)
                 try:
-                    msg = wire.recv_message(conn, self.max_frame_bytes, self.max_header_bytes)
+                    msg = wire.recv_message(
+                        conn, self.max_frame_bytes, self.max_header_bytes, auth=auth
+                    )
                 except wire.ConnectionClosed:
                     break
                 except wire.WireError as exc:
                     log.warning("connection %d: %s: %s", conn_id, exc.code, exc.message)
-                    self._send_error(conn, exc.request_id, exc.code, exc.message, exc.fatal)
+                    self._send_error(conn, exc.request_id, exc.code, exc.message, exc.fatal, auth)
                     if exc.fatal:
                         self._drain(conn, self.max_frame_bytes)
                         break
                     continue
+                prove_by = None
                 received = time.perf_counter()
+                if session is None and msg.type in SESSION_REQUESTS:
+                    session = self.sessions.create(owner=conn_id)
                 session, reply, close = self._handle(msg, session, conn_id, received)
                 try:
-                    wire.send_message(conn, *reply, request_id=msg.id)
+                    wire.send_message(conn, *reply, request_id=msg.id, auth=auth)
                 except OSError as exc:
                     log.warning("connection %d: cannot send the reply (%s)", conn_id, exc)
                     break
@@ -600,11 +681,46 @@ class PolicyServer:
         except (OSError, ValueError) as exc:  # peer reset, or the socket closed at shutdown
             log.info("connection %d ended: %s", conn_id, exc)
         finally:
-            self.sessions.detach(session, conn_id)
+            if session is not None:
+                self.sessions.detach(session, conn_id)
             with self._connections_lock:
                 self._connections.pop(conn_id, None)
             conn.close()
             log.info("connection %d closed", conn_id)
+
+    def _authenticate(self, conn: socket.socket, conn_id: int) -> frame_auth.FrameAuth | None:
+        """The handshake of :mod:`.frame_auth`; None when the peer failed it (then close)."""
+        conn.settimeout(self.auth_timeout_s)
+        request_id = None
+        try:
+            msg = wire.recv_message(conn, PRE_AUTH_MAX_FRAME_BYTES, PRE_AUTH_MAX_FRAME_BYTES)
+            request_id = msg.id
+            if msg.type != "auth":
+                raise RequestError(
+                    "auth_required",
+                    "this server requires a shared secret: the first frame must be 'auth' "
+                    "(PolicyClient(..., secret=...))",
+                )
+            try:
+                nonce = frame_auth.parse_nonce(msg.fields.get("client_nonce"), "client_nonce")
+            except ValueError as exc:
+                raise RequestError("bad_request", str(exc)) from None
+        except wire.ConnectionClosed:
+            return None
+        except TimeoutError:
+            self._send_error(conn, None, "auth_timeout",
+                             f"no 'auth' frame within auth_timeout_s={self.auth_timeout_s}", True)
+            return None
+        except (wire.WireError, RequestError) as exc:
+            log.warning("connection %d refused: %s: %s", conn_id, exc.code, exc.message)
+            self._send_error(conn, request_id, exc.code, exc.message, True)
+            self._drain(conn, PRE_AUTH_MAX_FRAME_BYTES)
+            return None
+        server_nonce = frame_auth.new_nonce()
+        auth = frame_auth.FrameAuth(self.secret, nonce, server_nonce, side="server")
+        fields = {"server_nonce": server_nonce.hex(), "proof": auth.proof().hex()}
+        wire.send_message(conn, "auth", fields, request_id=request_id)
+        return auth
 
     @staticmethod
     def _drain(conn: socket.socket, max_bytes: int, timeout_s: float = 1.0) -> None:
@@ -627,48 +743,41 @@ class PolicyServer:
             pass
 
     @staticmethod
-    def _send_error(conn, request_id, code: str, message: str, fatal: bool) -> None:
+    def _send_error(conn, request_id, code: str, message: str, fatal: bool, auth=None) -> None:
         try:
             wire.send_message(
                 conn,
                 "error",
                 {"code": code, "message": message, "fatal": fatal},
                 request_id=request_id,
+                auth=auth,
             )
         except OSError:
             pass
 
     # ------------------------------------------------------------------ requests
-    def _handle(self, msg: wire.Message, session: Session, conn_id: int, received: float):
+    def _handle(self, msg: wire.Message, session: Session | None, conn_id: int, received: float):
         """(session, (type, fields, arrays), close) for one request."""
-        if session.owner != conn_id:
-            message = f"session {session.id} was resumed by another connection"
-            return (
-                session,
-                ("error", {"code": "session_taken", "message": message, "fatal": True}, None),
-                True,
-            )
         try:
-            session.last_used = time.monotonic()
-            if msg.type == "hello":
+            if msg.type not in SESSION_REQUESTS:
+                self._refuse_request(msg.type)
+            if msg.type == "hello":  # may switch sessions: takes the locks it needs itself
                 session, fields = self._hello(msg, session, conn_id)
                 return session, ("hello", fields, None), False
-            if msg.type == "reset":
-                session.reset()
-                return session, ("reset", {"session": session.id}, None), False
-            if msg.type == "act":
-                fields, arrays = self._act(msg, session, received)
-                return session, ("action", fields, arrays), False
-            if msg.type == "bye":
-                self.sessions.drop(session)
+            with session.lock:
+                self._check_owner(session, conn_id)
+                session.last_used = time.monotonic()
+                if msg.type == "reset":
+                    session.reset()
+                    return session, ("reset", {"session": session.id}, None), False
+                if msg.type == "act":
+                    fields, arrays = self._act(msg, session, received)
+                    return session, ("action", fields, arrays), False
+                self.sessions.drop(session, conn_id)  # bye
                 return session, ("bye", {}, None), True
-            raise RequestError(
-                "unknown_type",
-                f"unknown message type {msg.type!r}; expected hello, reset, act or bye",
-            )
         except RequestError as exc:
-            fields = {"code": exc.code, "message": exc.message, "fatal": False}
-            return session, ("error", fields, None), False
+            fields = {"code": exc.code, "message": exc.message, "fatal": exc.fatal}
+            return session, ("error", fields, None), exc.fatal
         except Exception as exc:  # the policy failed: report it, keep serving
             log.exception("request %r of connection %d failed", msg.type, conn_id)
             fields = {
@@ -678,15 +787,40 @@ class PolicyServer:
             }
             return session, ("error", fields, None), False
 
+    def _refuse_request(self, msg_type: str) -> None:
+        if msg_type == "auth":
+            if self.secret is None:
+                raise RequestError(
+                    "auth_unavailable",
+                    "this server runs without a shared secret (loopback, or insecure=true): "
+                    "connect without one",
+                )
+            raise RequestError("bad_request", "this connection is already authenticated")
+        raise RequestError(
+            "unknown_type",
+            f"unknown message type {msg_type!r}; expected " + ", ".join(SESSION_REQUESTS),
+        )
+
+    @staticmethod
+    def _check_owner(session: Session, conn_id: int) -> None:
+        """Call with the session's lock held."""
+        if session.owner != conn_id:
+            raise RequestError(
+                "session_taken", f"session {session.id} was resumed by another connection",
+                fatal=True,
+            )
+
     def _hello(self, msg: wire.Message, session: Session, conn_id: int):
+        with session.lock:
+            self._check_owner(session, conn_id)
         wanted = msg.fields.get("session")
+        if wanted is not None and not isinstance(wanted, str):
+            raise RequestError("bad_request", f"'session' must be a string, found {wanted!r}")
         resumed = wanted is not None and wanted == session.id
-        if wanted is not None and wanted != session.id:
-            if not isinstance(wanted, str):
-                raise RequestError("bad_request", f"'session' must be a string, found {wanted!r}")
-            previous = self.sessions.resume(wanted, conn_id)
+        if wanted is not None and not resumed:
+            previous = self.sessions.resume(wanted, conn_id)  # waits for its request in progress
             if previous is not None:
-                self.sessions.drop(session)
+                self.sessions.drop(session, conn_id)
                 session, resumed = previous, True
         fields = self.describe()
         fields.update(session=session.id, resumed=resumed, history_steps=session.n_received)
@@ -700,6 +834,7 @@ class PolicyServer:
         session.add(obs)
         start = time.perf_counter()
         batch = self._policy_input(session.stacked())
+        out_of_range = self._out_of_range(batch)
         generator = session.generator
         if seed is not None:
             generator = torch.Generator(device=self.device).manual_seed(seed)
@@ -719,6 +854,7 @@ class PolicyServer:
             "obs_timestamp": session.last_timestamp,
             "history_steps": min(session.n_received, self.n_obs_steps),
             "ignored_keys": obs.ignored_keys,
+            "obs_out_of_range": out_of_range,
             "seed": seed,
             "num_inference_steps": steps or self.describe()["num_inference_steps"],
             "preprocess_ms": preprocess_ms,
@@ -726,6 +862,21 @@ class PolicyServer:
             "server_ms": (time.perf_counter() - received) * 1e3,
         }
         return fields, arrays
+
+    def _out_of_range(self, batch: Mapping[str, torch.Tensor]) -> dict[str, int]:
+        """Per low-dim key: values of the newest step beyond the normalizer's fitted range
+        by more than obs_range_margin (as the policy sees them, torque representation and
+        all)."""
+        normalizer = getattr(self.policy, "normalizer", None)
+        if self.obs_range_margin is None or normalizer is None:
+            return {}
+        return {
+            spec.key: normalizer[spec.key].count_out_of_range(
+                batch[spec.key][:, -1], self.obs_range_margin
+            )
+            for spec in self.specs
+            if spec.type == "low_dim" and spec.key in normalizer
+        }
 
     def _policy_input(self, stacked: Mapping[str, np.ndarray]) -> dict[str, torch.Tensor]:
         """History (To, wire shape) per key -> policy tensors (1, To, *shape_meta shape)."""

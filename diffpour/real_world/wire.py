@@ -15,6 +15,10 @@ times its item size and that the byte counts add up to the payload.
 A :class:`WireError` says whether the stream is still in step (``fatal=False``: the whole
 frame was read, only its content was bad, so the connection can go on) or not
 (``fatal=True``: bad prefix, oversized or truncated frame; the connection must be closed).
+
+On an authenticated connection (:mod:`.frame_auth`) each frame is followed by a 32-byte
+HMAC tag over the whole frame; a frame whose tag does not verify is refused (fatal) before
+its header is even parsed.
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from diffpour.real_world.frame_auth import TAG_BYTES, FrameAuth
 
 MAGIC = b"DPSV"
 PROTOCOL_VERSION = 1
@@ -99,8 +105,10 @@ def encode_message(
     fields: Mapping[str, Any] | None = None,
     arrays: Mapping[str, Any] | None = None,
     request_id: int | None = None,
+    auth: FrameAuth | None = None,
 ) -> list[bytes | memoryview]:
-    """The buffers of one frame (prefix + header, then each array without a copy)."""
+    """The buffers of one frame (prefix + header, then each array without a copy, then the
+    tag when ``auth`` is given)."""
     specs, buffers = [], []
     for name, value in (arrays or {}).items():
         array = _wire_array(str(name), value)
@@ -120,7 +128,10 @@ def encode_message(
     ).encode("utf-8")
     payload_bytes = sum(spec["nbytes"] for spec in specs)
     prefix = PREFIX.pack(MAGIC, PROTOCOL_VERSION, len(header), payload_bytes)
-    return [prefix + header, *buffers]
+    frame = [prefix + header, *buffers]
+    if auth is not None:
+        frame.append(auth.sign(frame))
+    return frame
 
 
 def send_message(
@@ -129,8 +140,9 @@ def send_message(
     fields: Mapping[str, Any] | None = None,
     arrays: Mapping[str, Any] | None = None,
     request_id: int | None = None,
+    auth: FrameAuth | None = None,
 ) -> None:
-    for buffer in encode_message(msg_type, fields, arrays, request_id):
+    for buffer in encode_message(msg_type, fields, arrays, request_id, auth):
         if len(buffer):
             sock.sendall(buffer)
 
@@ -274,8 +286,9 @@ def recv_message(
     sock: socket.socket,
     max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
     max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES,
+    auth: FrameAuth | None = None,
 ) -> Message:
-    """Read and check one frame.
+    """Read and check one frame (and its tag, when ``auth`` is given).
 
     Raises :class:`ConnectionClosed` when the peer closed the connection before a frame,
     ``TimeoutError`` when the socket's timeout passed before a frame began, and
@@ -286,6 +299,15 @@ def recv_message(
     header_bytes, payload_bytes = _check_prefix(bytes(prefix), max_frame_bytes, max_header_bytes)
     raw_header = _recv_exact(sock, header_bytes, "frame header")
     payload = _recv_exact(sock, payload_bytes, "frame payload")
+    if auth is not None:
+        tag = _recv_exact(sock, TAG_BYTES, "frame tag")
+        if not auth.verify((prefix, raw_header, payload), bytes(tag)):
+            raise WireError(
+                "bad_tag",
+                "the frame's HMAC tag does not verify: wrong secret, or the frame was altered, "
+                "replayed or reordered",
+                fatal=True,
+            )
     # The whole frame is in: from here on a bad frame leaves the stream in step.
     header = _parse_header(bytes(raw_header))
     specs = _array_specs(header, payload_bytes)

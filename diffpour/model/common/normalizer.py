@@ -196,6 +196,18 @@ class SingleFieldLinearNormalizer(nn.Module):
         scale, offset = self._params(x)
         return x * scale + offset
 
+    def count_out_of_range(self, x: Any, margin: float) -> int:
+        """How many values of ``x`` lie beyond the fitted data's range by more than ``margin``
+        (normalized units): in ``limits`` mode, what ``clip_margin=margin`` would clip.
+
+        One host sync per call: meant for a server's per-request check, not a training loop.
+        """
+        y = self.normalize_no_clip(x)
+        ends = self.normalize_no_clip(self.input_min), self.normalize_no_clip(self.input_max)
+        low = torch.minimum(*ends).to(y.device) - margin
+        high = torch.maximum(*ends).to(y.device) + margin
+        return int(((y < low) | (y > high)).sum())
+
     # ------------------------------------------------------------------ state dict
     def _load_from_state_dict(
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errs

@@ -9,19 +9,32 @@ returns the action chunk. Reported (median / p90 over ``--iters`` calls, after w
   preprocess     history -> policy tensors (uint8 HWC -> float CHW, to device) (server)
   transport      round trip - server time: framing, (de)serialisation, loopback TCP
 
+``--auth`` repeats the round trips on a server with a shared secret (handshake, HMAC-SHA256
+tag on every frame both ways) and times tagging and checking one request frame alone.
+``--load`` runs ``--good`` well-behaved clients concurrently, first alone, then beside
+``--bad-threads`` threads opening misbehaving connections (random bytes, HTTP requests, huge
+length prefixes, bad JSON, truncated frames, port scans, wrong secrets) for as long as the good
+clients run; it reports the good clients' round trips both times and the bad connections the
+server handled per second. The load runs on a server with a shared secret.
+
 The policy comes from the training config (``conf/``, variant multi_view_torque) with a
 small UNet and the image encoder resizing frames to ``--resize`` (so CPU runs stay short);
 ``--thesis`` uses the thesis network instead (UNet 256-512-1024, full-size ResNet input).
 
     python benchmarks/bench_serve.py [--iters 30] [--num-inference-steps 16] [--device auto]
+                                     [--auth] [--load [--good 2] [--bad-threads 8]]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import platform
 import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +44,8 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
-from diffpour.real_world import wire
+from diffpour.real_world import frame_auth, wire
+from diffpour.real_world.fault_clients import BAD_KINDS, bad_client
 from diffpour.real_world.policy_client import PolicyClient
 from diffpour.real_world.policy_server import PolicyServer
 from diffpour.workspace.config_util import apply_obs_variant, resolve_device
@@ -40,6 +54,7 @@ from diffpour.workspace.train_diffusion_unet_hybrid_workspace import build_polic
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 CAMERAS = ("camera_0", "camera_1", "camera_2")
 H, W = 240, 320
+SECRET = "benchmark secret, not for a robot"
 
 
 def make_policy(args) -> tuple[torch.nn.Module, dict]:
@@ -85,6 +100,69 @@ def stats(values: list[float]) -> tuple[float, float]:
     return float(np.median(values)), float(np.percentile(values, 90))
 
 
+def summary(values: list[float]) -> dict[str, float]:
+    return dict(zip(("median", "p90"), stats(values), strict=True))
+
+
+def round_trips(address, frames, iters: int, warmup: int, secret=None, desc=None, seed=0):
+    """Per part, the ms of ``iters`` act() calls of one client (after ``warmup`` calls)."""
+    parts = {"round_trip": [], "inference": [], "preprocess": [], "transport": []}
+    with PolicyClient(*address, timeout=120.0, secret=secret) as client:
+        info = client.hello()
+        steps = range(warmup + iters)
+        for i in tqdm.tqdm(steps, desc=desc, leave=False) if desc else steps:
+            obs = dict(frames[(seed + i) % len(frames)], timestamp=np.float64(i * 0.1))
+            actions, reply = client.act(obs, seed=i)
+            if i < warmup:
+                continue
+            parts["round_trip"].append(reply["round_trip_ms"])
+            parts["inference"].append(reply["inference_ms"])
+            parts["preprocess"].append(reply["preprocess_ms"])
+            parts["transport"].append(reply["round_trip_ms"] - reply["server_ms"])
+    assert actions.shape == (info["n_action_steps"], 16)
+    return parts, info
+
+
+def tag_cost_ms(frame: dict[str, np.ndarray], repeats: int = 20) -> float:
+    """Tagging one request frame on one side and checking it on the other, in ms."""
+    nonce = frame_auth.new_nonce()
+    sender = frame_auth.FrameAuth(SECRET.encode(), nonce, nonce, side="client")
+    receiver = frame_auth.FrameAuth(SECRET.encode(), nonce, nonce, side="server")
+    buffers = wire.encode_message("act", arrays=frame)
+    began = time.perf_counter()
+    for _ in range(repeats):
+        assert receiver.verify(buffers, sender.sign(buffers))
+    return (time.perf_counter() - began) * 1e3 / repeats
+
+
+def good_clients(address, frames, args, bad_threads: int) -> dict:
+    """``args.good`` clients' round trips, beside ``bad_threads`` misbehaving ones."""
+    done = threading.Event()
+    handled = []
+
+    def attack(i: int) -> None:
+        rng = np.random.default_rng(i)
+        k = 0
+        while not done.is_set():
+            bad_client(address, BAD_KINDS[(i + k) % len(BAD_KINDS)], rng, quiet_s=0.2)
+            handled.append(1)
+            k += 1
+
+    began = time.perf_counter()
+    with ThreadPoolExecutor(max(1, bad_threads)) as bad_pool:
+        attacks = [bad_pool.submit(attack, i) for i in range(bad_threads)]
+        with ThreadPoolExecutor(args.good) as pool:
+            runs = [pool.submit(round_trips, address, frames, args.iters, args.warmup,
+                                SECRET, None, 3 * g) for g in range(args.good)]
+            trips = [ms for run in runs for ms in run.result()[0]["round_trip"]]
+        done.set()
+        for attack_run in attacks:
+            attack_run.result()
+    seconds = time.perf_counter() - began
+    return {"round_trip_ms": summary(trips), "bad_connections": len(handled),
+            "bad_connections_per_s": len(handled) / seconds}
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--iters", type=int, default=30)
@@ -95,6 +173,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument("--auth", action="store_true", help="also with a shared secret")
+    parser.add_argument("--load", action="store_true", help="good clients beside bad ones")
+    parser.add_argument("--good", type=int, default=2, help="good clients in --load")
+    parser.add_argument("--bad-threads", type=int, default=8, help="bad-client threads (--load)")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -105,20 +187,27 @@ def main(argv=None) -> dict:
     frames = [observation(rng) for _ in range(8)]
     frame_bytes = sum(len(b) for b in wire.encode_message("act", arrays=frames[0]))
 
-    parts = {"round_trip": [], "inference": [], "preprocess": [], "transport": []}
     with PolicyServer(policy, shape_meta, port=0) as server:
-        with PolicyClient(*server.address, timeout=120.0) as client:
-            info = client.hello()
-            for i in tqdm.trange(args.warmup + args.iters, desc="act() round trips"):
-                obs = dict(frames[i % len(frames)], timestamp=np.float64(i * 0.1))
-                actions, reply = client.act(obs, seed=i)
-                if i < args.warmup:
-                    continue
-                parts["round_trip"].append(reply["round_trip_ms"])
-                parts["inference"].append(reply["inference_ms"])
-                parts["preprocess"].append(reply["preprocess_ms"])
-                parts["transport"].append(reply["round_trip_ms"] - reply["server_ms"])
-    assert actions.shape == (info["n_action_steps"], 16)
+        parts, info = round_trips(server.address, frames, args.iters, args.warmup,
+                                  desc="act() round trips")
+    extra = {}
+    if args.auth:
+        with PolicyServer(policy, shape_meta, port=0, secret=SECRET) as server:
+            tagged, _ = round_trips(server.address, frames, args.iters, args.warmup, SECRET,
+                                    desc="act() round trips, shared secret")
+        extra["auth"] = {"round_trip_ms": summary(tagged["round_trip"]),
+                         "transport_ms": summary(tagged["transport"]),
+                         "tag_and_check_request_ms": tag_cost_ms(frames[0])}
+    if args.load:
+        # One warning per refused connection: thousands here.
+        logging.getLogger("diffpour.real_world.policy_server").setLevel(logging.ERROR)
+        with PolicyServer(policy, shape_meta, port=0, secret=SECRET, max_connections=64,
+                          auth_timeout_s=2.0) as server:
+            quiet = good_clients(server.address, frames, args, bad_threads=0)
+            loaded = good_clients(server.address, frames, args, bad_threads=args.bad_threads)
+            alive = server._accept_thread.is_alive() and not server.stopped
+        extra["load"] = {"good_clients": args.good, "bad_threads": args.bad_threads,
+                         "quiet": quiet, "under_attack": loaded, "server_up": alive}
 
     device = str(info["device"])
     if device.startswith("cuda"):
@@ -132,8 +221,8 @@ def main(argv=None) -> dict:
         "num_inference_steps": args.num_inference_steps,
         "request_frame_bytes": frame_bytes,
         "iters": args.iters,
-        "ms": {name: dict(zip(("median", "p90"), stats(v), strict=True))
-               for name, v in parts.items()},
+        "ms": {name: summary(v) for name, v in parts.items()},
+        **extra,
     }
     print(
         f"\nact() over loopback: 3 x {H}x{W} RGB + robot_state(16) + joint_torque(14), "
@@ -147,6 +236,21 @@ def main(argv=None) -> dict:
     print(f"{'part':<12} {'median ms':>10} {'p90 ms':>10}")
     for name, values in result["ms"].items():
         print(f"{name:<12} {values['median']:>10.2f} {values['p90']:>10.2f}")
+    if "auth" in result:
+        auth = result["auth"]
+        print(f"with a shared secret: round trip {auth['round_trip_ms']['median']:.2f} ms median "
+              f"(p90 {auth['round_trip_ms']['p90']:.2f}), transport "
+              f"{auth['transport_ms']['median']:.2f} ms; tagging + checking one request frame "
+              f"{auth['tag_and_check_request_ms']:.2f} ms")
+    if "load" in result:
+        load = result["load"]
+        for name in ("quiet", "under_attack"):
+            run = load[name]
+            print(f"{load['good_clients']} good clients, {name.replace('_', ' ')}: round trip "
+                  f"{run['round_trip_ms']['median']:.2f} ms median (p90 "
+                  f"{run['round_trip_ms']['p90']:.2f}); bad connections handled: "
+                  f"{run['bad_connections']} ({run['bad_connections_per_s']:.0f}/s)")
+        print(f"server still up: {load['server_up']}")
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2))
     return result

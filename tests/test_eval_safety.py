@@ -1,11 +1,18 @@
 """The action safety filter in the simulated rollouts: off by default, counted when on."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
-from diffpour.common.action_safety import ActionSafetyFilter
+from diffpour.common.action_safety import ActionSafetyConfig, ActionSafetyFilter
 from diffpour.env_runner.sim_pouring_runner import SimPouringRunner
+from diffpour.workspace.evaluate import apply_overrides
+
+REPO = Path(__file__).resolve().parents[1]
 
 LOW_DIM_META = {
     "obs": {"robot_state": {"shape": [16], "type": "low_dim"},
@@ -82,3 +89,13 @@ def test_enabled_filter_limits_what_the_arms_are_sent_and_counts_it(unfiltered, 
     assert report["interventions"]["gripper_rate"] == 2 * N_ACTION
     assert report["held_steps"] == 0 and summary["trials"][0]["safety"] == report
     assert metrics["test/safety_intervened_step_rate"] == 1.0
+
+
+def test_eval_switches_the_filter_on_for_a_checkpoint_that_predates_it():
+    overrides = ["checkpoint=x.ckpt", "task.eval_runner.safety.enabled=true"]
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        composed = compose("eval", overrides=overrides)
+    stored = OmegaConf.create({"task": {"eval_runner": {"n_trials": 20}}})  # no safety node
+    apply_overrides(stored, composed, overrides)
+    safety = ActionSafetyConfig.from_config(stored.task.eval_runner.safety)
+    assert safety == ActionSafetyConfig()  # enabled, the robot's settings

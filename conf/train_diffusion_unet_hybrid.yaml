@@ -156,7 +156,8 @@ hydra:
           - dataloader.num_workers
           - val_dataloader.num_workers
   run:
-    dir: outputs/${now:%Y.%m.%d}/${now:%H.%M.%S}_${name}_${task_name}_${obs.name}
+    # launch_time: Hydra's now, shared by the ranks of a torchrun launch (one directory)
+    dir: outputs/${launch_time:%Y.%m.%d}/${launch_time:%H.%M.%S}_${name}_${task_name}_${obs.name}
   sweep:
     dir: multirun/${now:%Y.%m.%d}/${now:%H.%M.%S}_${name}_${task_name}
     subdir: ${hydra.job.override_dirname}

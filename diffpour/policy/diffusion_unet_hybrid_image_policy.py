@@ -31,6 +31,7 @@ from collections.abc import Mapping, Sequence
 import torch
 import torch.nn.functional as F
 
+from diffpour.common import batch_shard
 from diffpour.model.common.action_representation import (
     STATE_KEY,
     check_action_representation,
@@ -284,8 +285,9 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         trajectory = self.normalizer["action"].normalize(action)
         global_cond = self.encode_obs(nobs)
 
-        noise = torch.randn(trajectory.shape, device=trajectory.device)
-        timesteps = torch.randint(
+        # batch_shard: a data-parallel rank draws for its rows of the global batch.
+        noise = batch_shard.randn(trajectory.shape, device=trajectory.device)
+        timesteps = batch_shard.randint(
             0, self.num_train_timesteps, (bsz,), device=trajectory.device, dtype=torch.long
         )
         noisy = self.noise_scheduler.add_noise(trajectory, noise, timesteps)

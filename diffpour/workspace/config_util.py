@@ -11,6 +11,7 @@ import torch
 from hydra.errors import InstantiationException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from diffpour.common import distributed
 from diffpour.common.config import to_plain
 
 
@@ -65,6 +66,12 @@ def register_resolvers() -> None:
     """Make the resolvers of the configs available to OmegaConf (idempotent)."""
     OmegaConf.register_new_resolver("checkpoint_run_dir", checkpoint_run_dir, replace=True)
     OmegaConf.register_new_resolver("eval_base_dir", eval_base_dir, replace=True)
+    # Like Hydra's ${now:...}, but one time for all ranks of a multi-process run, so that
+    # they resolve the same run directory.
+    OmegaConf.register_new_resolver(
+        "launch_time", lambda pattern: distributed.launch_time().strftime(pattern),
+        use_cache=True, replace=True,
+    )
 
 
 def apply_obs_variant(cfg: DictConfig) -> DictConfig:

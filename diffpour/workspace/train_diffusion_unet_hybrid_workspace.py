@@ -1,7 +1,13 @@
-"""Training loop of the hybrid image diffusion policy: EMA, AdamW, cosine LR, checkpoints."""
+"""Training loop of the hybrid image diffusion policy: EMA, AdamW, cosine LR, checkpoints.
+
+Started by torchrun (or as a Slurm job of several tasks), every rank runs this loop on its
+part of each global batch of ``dataloader.batch_size`` x world size samples (see
+``data_parallel``); rank 0 alone keeps the EMA, evaluates, logs and writes checkpoints.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import itertools
 import math
@@ -17,8 +23,9 @@ import torch
 import tqdm
 from diffusers.optimization import get_scheduler
 from omegaconf import DictConfig, OmegaConf
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Sampler
 
+from diffpour.common import distributed
 from diffpour.common.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -35,6 +42,8 @@ from diffpour.env_runner.offline_eval import (
     hold_still_dims,
     hold_still_summary,
 )
+from diffpour.model.common.normalizer import LinearNormalizer
+from diffpour.workspace import data_parallel
 from diffpour.workspace.base_workspace import (
     BaseWorkspace,
     capture_rng_state,
@@ -69,11 +78,13 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
 
     def __init__(self, cfg: DictConfig, output_dir: str | os.PathLike | None = None):
         super().__init__(cfg, output_dir=output_dir)
+        self.dist = distributed.init()  # one process unless torchrun or a Slurm job started ranks
         self.mixed_precision = check_mixed_precision(cfg.training.get("mixed_precision", "no"))
         self._configure_torch()  # threads before anything is built
         seed_everything(cfg.training.seed)
         self.model = build_policy(cfg)
-        self.ema_model = copy.deepcopy(self.model) if cfg.training.use_ema else None
+        use_ema = cfg.training.use_ema and self.dist.is_main  # only rank 0 evaluates and saves
+        self.ema_model = copy.deepcopy(self.model) if use_ema else None
         self.ema = (
             instantiate(cfg.ema, model=self.ema_model)
             if self.ema_model is not None
@@ -82,6 +93,7 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         trainable = [p for p in self.model.parameters() if p.requires_grad]
         self.optimizer = instantiate(cfg.optimizer, params=trainable)
         self.lr_scheduler = None  # built in run(): its length depends on the dataset
+        self._parallel: data_parallel.DataParallelStep | None = None  # set in run() for ranks
         topk = cfg.checkpoint.topk
         # Its directory is set in run(), once the run directory is known.
         self.topk = TopKCheckpointManager(None, topk.monitor_key, mode=topk.mode, k=topk.k)
@@ -123,13 +135,46 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         restore_rng_state(state["rng"])
 
     # ----------------------------------------------------------------------- training
-    def _dataloader(self, dataset, cfg_loader: DictConfig, generator: torch.Generator | None):
+    def _dataloader(
+        self, dataset, cfg_loader: DictConfig, generator: torch.Generator | None,
+        batch_sampler: Sampler[list[int]] | None = None,
+    ):
         kwargs = OmegaConf.to_container(cfg_loader, resolve=True)
         if kwargs.get("num_workers", 0) == 0:
             kwargs["persistent_workers"] = False
+        if batch_sampler is not None:  # it does the batching, shuffling and dropping
+            for key in ("batch_size", "shuffle", "drop_last", "sampler"):
+                kwargs.pop(key, None)
         return DataLoader(
-            dataset, generator=generator, worker_init_fn=_seed_worker, **kwargs
+            dataset, generator=generator, worker_init_fn=_seed_worker,
+            batch_sampler=batch_sampler, **kwargs
         )
+
+    def _train_dataloader(self, dataset, generator: torch.Generator):
+        if not self.dist.enabled:
+            return self._dataloader(dataset, self.cfg.dataloader, generator)
+        sampler = data_parallel.rank_batch_sampler(dataset, self.cfg.dataloader, generator,
+                                                   self.dist)
+        return self._dataloader(dataset, self.cfg.dataloader, generator, sampler)
+
+    def _build_dataset(self):
+        if not self.dist.enabled:
+            return instantiate(self.cfg.task.dataset)
+        # Rank 0 first: a simulated task collects its store on first use.
+        dataset = instantiate(self.cfg.task.dataset) if self.dist.is_main else None
+        distributed.barrier()
+        return dataset if dataset is not None else instantiate(self.cfg.task.dataset)
+
+    def _fitted_normalizer(self, dataset) -> LinearNormalizer:
+        """Fitted once (by rank 0 under several processes) and shared."""
+        if not self.dist.enabled:
+            return dataset.get_normalizer()
+        state = distributed.broadcast_object(
+            dataset.get_normalizer().state_dict() if self.dist.is_main else None
+        )
+        normalizer = LinearNormalizer()
+        normalizer.load_state_dict(state)
+        return normalizer
 
     def _configure_torch(self) -> None:
         training = self.cfg.training
@@ -177,9 +222,10 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
             return False
         checkpoint = load_checkpoint(latest)
         self.load_state_dict(checkpoint.state)
-        tqdm.tqdm.write(
-            f"Resuming from {latest} (epoch {self.epoch}, global step {self.global_step})"
-        )
+        if self.dist.is_main:
+            tqdm.tqdm.write(
+                f"Resuming from {latest} (epoch {self.epoch}, global step {self.global_step})"
+            )
         return True
 
     @torch.no_grad()
@@ -233,21 +279,24 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
 
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
-        device = resolve_device(cfg.training.device)
+        main = self.dist.is_main
+        device = distributed.rank_device(resolve_device(cfg.training.device))
         self.topk.save_dir = self.checkpoint_dir
-        self.write_config()
-        remove_stale_tmp_files(self.checkpoint_dir)
+        if main:
+            self.write_config()
+            remove_stale_tmp_files(self.checkpoint_dir)
 
         # The dataset checks the store against shape_meta before anything trains.
-        dataset = instantiate(cfg.task.dataset)
+        dataset = self._build_dataset()
         val_dataset = dataset.get_validation_dataset()
         loader_generator = torch.Generator()
-        train_loader = self._dataloader(dataset, cfg.dataloader, loader_generator)
+        train_loader = self._train_dataloader(dataset, loader_generator)
         val_loader = self._dataloader(val_dataset, cfg.val_dataloader, None)
         if len(train_loader) == 0:
+            ranks = f" per rank, {self.dist.world_size} ranks" if self.dist.enabled else ""
             raise ValueError(
                 f"{cfg.task.dataset_path}: no training windows (dataset of {len(dataset)} "
-                f"samples, batch size {cfg.dataloader.batch_size})"
+                f"samples, batch size {cfg.dataloader.batch_size}{ranks})"
             )
 
         steps_per_epoch = len(train_loader)
@@ -263,7 +312,7 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         )
 
         if not self._resume_if_possible():
-            normalizer = dataset.get_normalizer()
+            normalizer = self._fitted_normalizer(dataset)
             self.model.set_normalizer(normalizer)
             if self.ema_model is not None:
                 self.ema_model.set_normalizer(normalizer)
@@ -272,20 +321,27 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         if self.ema_model is not None:
             self.ema_model.to(device)
         _optimizer_to(self.optimizer, device)
+        if self.dist.enabled:
+            self._parallel = data_parallel.DataParallelStep(self.model, device,
+                                                            self.mixed_precision)
 
         # Setting up the runner and wandb must not shift the random streams of a resumed run.
+        # Only rank 0 evaluates and logs.
         rng_state = capture_rng_state()
-        env_runner = instantiate(cfg.task.env_runner, output_dir=str(self.output_dir))
-        json_logger = JsonLogger(self.output_dir / LOG_FILE)
-        json_logger.truncate_after(self.global_step - 1)
-        wandb_run = self._start_wandb()
+        env_runner = json_logger = wandb_run = None
+        if main:
+            env_runner = instantiate(cfg.task.env_runner, output_dir=str(self.output_dir))
+            json_logger = JsonLogger(self.output_dir / LOG_FILE)
+            json_logger.truncate_after(self.global_step - 1)
+            wandb_run = self._start_wandb()
         restore_rng_state(rng_state)
-        if self.epoch >= cfg.training.num_epochs:
+        distributed.sync_rng_from_main(device)  # a resumed rank restored rank 0's streams too
+        if self.epoch >= cfg.training.num_epochs and main:
             tqdm.tqdm.write(f"{self.output_dir}: all {self.epoch} epochs are done already")
         last_log: dict[str, Any] = {}
         epochs_this_run = 0
         try:
-            with json_logger:
+            with json_logger if json_logger is not None else contextlib.nullcontext():
                 while self._stop_reason(epochs_this_run) is None:
                     minutes_before = self.train_seconds / 60.0
                     last_log = self._train_epoch(
@@ -295,13 +351,17 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
                     epochs_this_run += 1
                     snapshot = self._snapshot_due(minutes_before)
                     stopping = self._stop_reason(epochs_this_run) is not None
+                    if not main:
+                        continue
                     if self.epoch % cfg.training.checkpoint_every == 0 or stopping or snapshot:
                         self._checkpoint(last_log)
                     if snapshot:
                         link_or_copy(self.latest_checkpoint_path, self.checkpoint_dir / snapshot)
         finally:
-            wandb_run.finish()
-        if self._stop_reason(epochs_this_run) == "budget":
+            if wandb_run is not None:
+                wandb_run.finish()
+        distributed.barrier()  # the ranks leave together, once rank 0's last checkpoint is written
+        if self._stop_reason(epochs_this_run) == "budget" and main:
             tqdm.tqdm.write(f"{self.output_dir}: training budget of "
                             f"{cfg.training.max_train_minutes} minutes spent "
                             f"({self.train_seconds / 60:.1f})")
@@ -347,19 +407,26 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         with tqdm.tqdm(
             train_loader, total=steps_per_epoch, desc=f"Training epoch {self.epoch}",
             leave=False, mininterval=cfg.training.tqdm_interval_sec,
+            disable=not self.dist.is_main,
         ) as bar:
             for batch_idx, batch in enumerate(bar):
                 if batch_idx >= steps_per_epoch:
                     break
-                if sampling_batch is None:
+                if sampling_batch is None and self._parallel is None:
                     sampling_batch = dict_apply(batch, lambda t: t.clone())
-                # Forward and loss in the configured precision; backward outside autocast.
-                with autocast(self.mixed_precision, device):
-                    loss = self.model.compute_loss(to_device(batch, device))
-                (loss / accumulate).backward()
-                pending += 1
                 last_batch = batch_idx == steps_per_epoch - 1
-                if pending == accumulate or last_batch:
+                step_now = pending + 1 == accumulate or last_batch
+                if self._parallel is None:
+                    # Forward and loss in the configured precision; backward outside autocast.
+                    with autocast(self.mixed_precision, device):
+                        loss = self.model.compute_loss(to_device(batch, device))
+                    (loss / accumulate).backward()
+                else:
+                    shard = train_loader.batch_sampler.shards[batch_idx]
+                    loss = self._parallel.backward(to_device(batch, device), shard, accumulate,
+                                                   sync=step_now)
+                pending += 1
+                if step_now:
                     self._optimizer_step()
                     pending = 0
                 loss_value = loss.item()
@@ -377,6 +444,27 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
                     self.global_step += 1
 
         step_log["train_loss"] = float(np.mean(losses))
+        if self.dist.is_main:
+            step_log.update(self._evaluate(sampling_batch, train_loader, val_loader, env_runner,
+                                           device))
+        self.model.train()
+        self.train_seconds += time.perf_counter() - epoch_start
+        if self.dist.enabled:  # rank 0's clock decides the time budget and snapshots
+            self.train_seconds = distributed.broadcast_object(self.train_seconds)
+            distributed.sync_rng_from_main(device)
+        step_log["train_minutes"] = self.train_seconds / 60.0
+        self._log(step_log, json_logger, wandb_run)
+        self.global_step += 1
+        self.epoch += 1
+        return step_log
+
+    def _evaluate(
+        self, sampling_batch, train_loader, val_loader, env_runner, device
+    ) -> dict[str, Any]:
+        """What is due at the end of this epoch: rollouts, validation loss, sampled actions
+        (on the epoch's first batch; a rank's batch is part of it, so it is loaded whole)."""
+        cfg = self.cfg
+        step_log: dict[str, Any] = {}
         policy = self.ema_model if self.ema_model is not None else self.model
         policy.eval()
         epoch_number = self.epoch + 1
@@ -387,16 +475,12 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
             if val_loss is not None:
                 step_log["val_loss"] = val_loss
         if epoch_number % cfg.training.sample_every == 0:
+            if sampling_batch is None:
+                sampling_batch = data_parallel.first_global_batch(train_loader)
             step_log["train_action_mse_error"] = self._sampled_action_mse(
                 policy, sampling_batch, device
             )
             step_log.update(self._val_chunk_errors(policy, val_loader, device))
-        self.model.train()
-        self.train_seconds += time.perf_counter() - epoch_start
-        step_log["train_minutes"] = self.train_seconds / 60.0
-        self._log(step_log, json_logger, wandb_run)
-        self.global_step += 1
-        self.epoch += 1
         return step_log
 
     def _optimizer_step(self) -> None:
@@ -411,6 +495,8 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
 
     @staticmethod
     def _log(step_log, json_logger, wandb_run) -> None:
+        if json_logger is None:  # a rank other than 0
+            return
         json_logger.log(step_log)
         wandb_run.log(step_log, step=step_log["global_step"])
 

@@ -7,6 +7,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from diffpour.common import batch_shard
+
 
 class CropRandomizer(nn.Module):
     """Crop ``(B, C, H, W)`` images to ``crop_shape`` = (h, w).
@@ -34,8 +36,9 @@ class CropRandomizer(nn.Module):
         if not (self.training and self.random):
             top, left = (h - self.crop_h) // 2, (w - self.crop_w) // 2
             return x[:, :, top : top + self.crop_h, left : left + self.crop_w]
-        tops = torch.randint(0, h - self.crop_h + 1, (b,)).to(x.device)
-        lefts = torch.randint(0, w - self.crop_w + 1, (b,)).to(x.device)
+        # batch_shard: a data-parallel rank draws the offsets of its rows of the global batch.
+        tops = batch_shard.randint(0, h - self.crop_h + 1, (b,)).to(x.device)
+        lefts = batch_shard.randint(0, w - self.crop_w + 1, (b,)).to(x.device)
         rows = tops[:, None] + torch.arange(self.crop_h, device=x.device)  # (B, h)
         cols = lefts[:, None] + torch.arange(self.crop_w, device=x.device)  # (B, w)
         batch = torch.arange(b, device=x.device)[:, None, None]

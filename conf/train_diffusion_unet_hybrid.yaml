@@ -59,6 +59,11 @@ policy:
   n_groups: 8
   cond_predict_scale: true
   action_representation: ${action_representation}
+  # Inference only: encode each camera frame once and reuse its features while it stays in
+  # the observation history (the same actions to float rounding). Pays when one frame arrives
+  # per call, as at the policy server (it builds the policy from this config); rollouts that
+  # step n_action_steps >= n_obs_steps between calls gain nothing.
+  cache_frames: false
 
 ema:
   _target_: diffpour.model.diffusion.ema_model.EMAModel

@@ -19,6 +19,11 @@ current joint position (``robot_state`` at the last observation step); ``compute
 converts the batch's absolute targets and ``predict_action`` converts back, so callers only
 see absolute targets (``diffpour.model.common.action_representation``).
 
+``cache_frames=True``: ``predict_action`` encodes each camera frame once and reuses its
+features while it stays in the observation history (``diffpour.model.vision.frame_cache``):
+a caller that adds one frame per call saves (n_obs_steps - 1) / n_obs_steps of the image
+encoding. ``reset()`` clears the cache (call it between episodes).
+
 Inference precision: the UNet may be converted to bfloat16 (``policy.model.to(torch.bfloat16)``)
 to halve the weight traffic of each denoising step; the chunk and the scheduler stay float32.
 """
@@ -40,6 +45,7 @@ from diffpour.model.common.action_representation import (
 )
 from diffpour.model.common.normalizer import LinearNormalizer
 from diffpour.model.diffusion.conditional_unet1d import ConditionalUnet1D
+from diffpour.model.vision.frame_cache import FrameFeatureCache
 from diffpour.model.vision.multi_image_obs_encoder import MultiImageObsEncoder
 from diffpour.policy.base_image_policy import BaseImagePolicy
 
@@ -75,6 +81,7 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         n_groups: int = 8,
         cond_predict_scale: bool = True,
         action_representation: str = "absolute",
+        cache_frames: bool = False,
     ):
         super().__init__()
         self.action_representation = action_representation
@@ -121,6 +128,7 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         self.num_train_timesteps = int(noise_scheduler.config.num_train_timesteps)
         self.num_inference_steps = self._check_steps(num_inference_steps)
         self.last_timing: dict[str, float] = {}
+        self.frame_cache = FrameFeatureCache() if cache_frames else None
 
     # ------------------------------------------------------------------ setup
     def _check_steps(self, steps: int | None) -> int:
@@ -204,6 +212,17 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         features = self.obs_encoder(flat)
         return features.reshape(batch, -1)
 
+    def _inference_cond(self, nobs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        # Random crops in training mode: every call encodes afresh.
+        if self.frame_cache is None or self.training:
+            return self.encode_obs(nobs)
+        return self.frame_cache.global_cond(self.obs_encoder, nobs)
+
+    def reset(self) -> None:
+        """Forget the frames seen so far (the frame cache); call it between episodes."""
+        if self.frame_cache is not None:
+            self.frame_cache.clear()
+
     def conditional_sample(
         self,
         global_cond: torch.Tensor,
@@ -225,7 +244,9 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         model_dtype = next(self.model.parameters()).dtype
         cache = self.model.prepare_condition(global_cond.to(model_dtype), batch)
         for t in scheduler.timesteps:
-            model_output = self.model(trajectory.to(model_dtype), t, cond_cache=cache).float()
+            # The step index on the UNet's device: no host copy inside a compiled CUDA graph.
+            t_model = t.to(global_cond.device)
+            model_output = self.model(trajectory.to(model_dtype), t_model, cond_cache=cache).float()
             trajectory = scheduler.step(
                 model_output, t, trajectory, generator=generator
             ).prev_sample
@@ -244,7 +265,7 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         t_start = self._clock()
         obs = self._select_obs(obs_dict, last=True, where="obs_dict")
         nobs = self.normalizer.normalize(obs)
-        global_cond = self.encode_obs(nobs)
+        global_cond = self._inference_cond(nobs)
         t_encoded = self._clock()
         naction = self.conditional_sample(global_cond, generator, num_inference_steps)
         t_denoised = self._clock()

@@ -219,18 +219,29 @@ class MultiImageObsEncoder(nn.Module):
                 return model(x)
         return model(x)
 
-    def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        batch = self._check(obs)
-        features = []
-        if self.rgb_keys:
-            images = [self.preprocess[k](obs[k]) for k in self.rgb_keys]
-            if self.share_rgb_model:
-                # One pass over all cameras (same size, checked in __init__).
-                out = self._encode_rgb(self.rgb_models["shared"], torch.cat(images, dim=0))
-                features += list(out.reshape(len(images), batch, -1).unbind(0))
-            else:
-                for key, img in zip(self.rgb_keys, images, strict=True):
-                    features.append(self._encode_rgb(self.rgb_models[key], img).reshape(batch, -1))
-        for key in self.low_dim_keys:
-            features.append(obs[key].reshape(batch, -1))
+    def encode_rgb(self, images: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Image features {key: (N, F)} of the images {key: (N, 3, H, W)} of every rgb key."""
+        batch = next(iter(images.values())).shape[0] if images else 0
+        processed = [self.preprocess[k](images[k]) for k in self.rgb_keys]
+        if self.share_rgb_model:
+            # One pass over all cameras (same size, checked in __init__).
+            out = self._encode_rgb(self.rgb_models["shared"], torch.cat(processed, dim=0))
+            return dict(zip(self.rgb_keys, out.reshape(len(processed), batch, -1).unbind(0),
+                            strict=True))
+        return {
+            key: self._encode_rgb(self.rgb_models[key], img).reshape(batch, -1)
+            for key, img in zip(self.rgb_keys, processed, strict=True)
+        }
+
+    def combine(
+        self, rgb_features: Mapping[str, torch.Tensor], obs: Mapping[str, torch.Tensor]
+    ) -> torch.Tensor:
+        """(N, D): the image features of :meth:`encode_rgb`, then the low-dim keys of ``obs``."""
+        features = [rgb_features[k] for k in self.rgb_keys]
+        batch = features[0].shape[0] if features else obs[self.low_dim_keys[0]].shape[0]
+        features += [obs[key].reshape(batch, -1) for key in self.low_dim_keys]
         return torch.cat(features, dim=-1)
+
+    def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        self._check(obs)
+        return self.combine(self.encode_rgb({k: obs[k] for k in self.rgb_keys}), obs)

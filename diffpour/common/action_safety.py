@@ -10,7 +10,7 @@ against the last target that passed (the arms' pose at :meth:`ActionSafetyFilter
   joint_step    each arm's step at most ``max_joint_speed_fraction`` of the data-sheet joint
                 speeds (pouring_env.JOINT_SPEED_LIMITS) times the control period
   gripper_rate  each gripper command changes at most ``max_gripper_rate`` per second
-  workspace     optional: each arm's TCP (forward kinematics of the same model, ArmIK) inside
+  workspace     optional: each arm's TCP (forward kinematics of the iiwa 7 model) inside
                 a box in that arm's base frame
 
 ``mode=clamp`` sends the nearest target that passes: a joint at its limit, the arm's step
@@ -31,7 +31,7 @@ import numpy as np
 
 from diffpour.common.config import to_plain
 from diffpour.force.arms import ARMS, arm_joint_slice, gripper_column
-from diffpour.sim.ik import ArmIK
+from diffpour.force.gravity import default_model
 from diffpour.sim.pouring_env import JOINT_SPEED_LIMITS
 from diffpour.sim.scene import SCENE_XML
 
@@ -121,21 +121,17 @@ def joint_ranges() -> tuple[np.ndarray, np.ndarray]:
 
 
 class TcpBox:
-    """A box for one arm's TCP in the arm's own base frame (forward kinematics, ArmIK)."""
+    """A box for one arm's TCP in the arm's own base frame (forward kinematics of the
+    project's iiwa 7 model, the same as the ee_pose observation's)."""
 
     def __init__(self, arm: str, low: Sequence[float], high: Sequence[float]):
         self.low = np.asarray(low, dtype=float)
         self.high = np.asarray(high, dtype=float)
-        model = _scene_model()
-        self.ik = ArmIK(model, f"{arm}/")
-        self.ik.forward(np.zeros(7))  # places the (fixed) base body too
-        base = model.body(f"{arm}/link_0").id
-        self.base_pos = self.ik.data.xpos[base].copy()
-        self.base_rot = self.ik.data.xmat[base].reshape(3, 3).copy()
+        self.arm_model = default_model().arms[arm]
 
     def tcp(self, q: np.ndarray) -> np.ndarray:
-        pos, _ = self.ik.forward(q)
-        return self.base_rot.T @ (pos - self.base_pos)
+        pos, _ = self.arm_model.tcp_pose(q)
+        return pos
 
     def contains(self, q: np.ndarray) -> bool:
         p = self.tcp(q)

@@ -14,7 +14,6 @@ and a network would otherwise see as jumps while the source is tilted to pour.
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
 from diffpour.force.arms import ARMS, arm_joint_slice
@@ -38,12 +37,8 @@ def tcp_pose_features(robot_state: np.ndarray) -> np.ndarray:
     out = np.empty((len(state), DERIVED_SHAPES["ee_pose"][0]), dtype=np.float32)
     for k, arm in enumerate(ARMS):
         arm_model = default_model().arms[arm]
-        model, data = arm_model.model, arm_model.data
         for t, q in enumerate(state[:, arm_joint_slice(arm)]):
-            data.qpos[arm_model.qpos_ids] = q
-            mujoco.mj_kinematics(model, data)
-            rot = data.site_xmat[arm_model.flange_site].reshape(3, 3)
-            pos = data.site_xpos[arm_model.flange_site] + rot @ arm_model.tcp_offset
+            pos, rot = arm_model.tcp_pose(q)
             out[t, 9 * k : 9 * k + 9] = np.concatenate([pos, rot[:, 0], rot[:, 1]])
     return out[0] if single else out
 

@@ -198,6 +198,13 @@ class ArmModel:
             out[t] = self.data.qfrc_inverse[self.dof_ids]
         return out[0] if single else out
 
+    def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The TCP's position and the flange's rotation matrix in the base frame, q (7,)."""
+        self._set_state(np.asarray(q, dtype=np.float64), None)
+        mujoco.mj_kinematics(self.model, self.data)
+        rot = self.data.site_xmat[self.flange_site].reshape(3, 3).copy()
+        return self.data.site_xpos[self.flange_site] + rot @ self.tcp_offset, rot
+
     def point_jacobians(self, q: np.ndarray, offset=None):
         """Translational and rotational Jacobians (3, 7) of a point ``offset`` [m] from the
         flange (flange axes; default the TCP), and the point's position in the base frame."""

@@ -63,11 +63,12 @@ def reach_of_seed(env: PouringEnv, seed: int, shoulder, behind: float) -> dict:
     pos, rot, waypoints = expert.reach_poses(ARM, "source")
     a4_limit = env.ik[ARM].lower[3]
     row = {"seed": seed}
-    for name, target in zip(("hover", "standoff", "grasp"), (*waypoints, pos), strict=True):
-        path = expert.plan_line(ARM, target, rot)
+    for name, (target, target_rot) in zip(("hover", "standoff", "grasp"),
+                                          (*waypoints, (pos, rot)), strict=True):
+        path = expert.plan_line(ARM, target, target_rot)
         expert.q_cmd[ARM] = path[-1]
         reached, _ = expert.env.ik[ARM].forward(path[-1])
-        wrist = target - behind * rot[:, 2]
+        wrist = target - behind * target_rot[:, 2]
         row[name] = {
             "wrist_distance": float(np.linalg.norm(wrist - shoulder)),
             "end_error": float(np.linalg.norm(reached - target)),

@@ -55,7 +55,7 @@ class ExpertParams:
     # stays clear of the right hand when the source is tilted
     right_pitch: float  # [rad] the same for the right hand and the target
     right_yaw: float  # [rad] heading of the right arm's grasp: from the side, out of the way
-    pregrasp_distance: float  # [m] stand-off along the approach axis
+    pregrasp_distance: float  # [m] stand-off: along the approach axis (right), above (left)
     hover_height: float  # [m] above the stand-off point, where the reach starts descending
     grasp_height: float  # fraction of the container height
     close_time: float  # [s]
@@ -68,6 +68,7 @@ class ExpertParams:
     pour_time: float  # [s] to reach the pour angle
     settle_wait: float  # [s] to wait once the source is empty
     max_stream: int  # grains in the air above which the tilt pauses
+    left_approach_pitch: float  # [rad] the left hand's tilt while it comes down from above
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> ExpertParams:
@@ -94,6 +95,8 @@ class ExpertParams:
             pour_time=float(rng.uniform(5.0, 8.0)),
             settle_wait=float(rng.uniform(0.5, 1.5)),
             max_stream=int(rng.integers(3, 7)),
+            # Drawn last, so that every other style parameter of a seed is unchanged.
+            left_approach_pitch=math.radians(rng.uniform(45.0, 60.0)),
         )
 
 
@@ -247,13 +250,12 @@ class ScriptedExpert:
     def _container_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         return self.env.container_pose(name)
 
-    def _grasp_pose(self, arm: str, name: str, pitch: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(grasp TCP position, rotation, stand-off position) for a side grasp of a standing
-        container, the hand tilted ``pitch`` downwards.
+    def _grasp_pose(self, arm: str, name: str) -> tuple[np.ndarray, float]:
+        """(grasp TCP position, heading) for a side grasp of a standing container.
 
-        The left hand comes from its base; the right hand grasps the target from its outer
-        side, so that the two hands stay apart while the source is tilted over the target.
+        The left hand heads away from its base; the right hand grasps the target from its
+        outer side, so that the two hands stay apart while the source is tilted over the
+        target.
         """
         geom = getattr(self.env.config.scene, name)
         centre, _ = self._container_pose(name)
@@ -261,25 +263,37 @@ class ScriptedExpert:
         yaw = math.atan2(centre[1] - base[1], centre[0] - base[0])
         if arm == "right":
             yaw = self.params.right_yaw
-        rot = grasp_rotation(yaw, pitch)
-        pos = centre + np.array([0.0, 0.0, self.params.grasp_height * geom.height])
-        pre = pos - self.params.pregrasp_distance * rot[:, 2] + np.array([0.0, 0.0, 0.03])
-        return pos, rot, pre
+        return centre + np.array([0.0, 0.0, self.params.grasp_height * geom.height]), yaw
 
     def reach_poses(self, arm: str, name: str
-                    ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
-        """(grasp TCP position, rotation, (hover, stand-off) positions before it)."""
-        pitch = self.params.left_pitch if arm == "left" else self.params.right_pitch
-        pos, rot, pre = self._grasp_pose(arm, name, pitch)
-        # Come from above the stand-off point: a straight line from home could sweep the
-        # fingers through the container.
-        hover = pre + np.array([0.0, 0.0, self.params.hover_height])
-        return pos, rot, (hover, pre)
+                    ) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+        """(grasp TCP position, rotation, the (position, rotation) waypoints before it).
+
+        Every reach hovers above its stand-off first: a straight line from home could sweep
+        the fingers through the container. The right hand then comes in along its approach
+        axis. The left hand comes straight down onto the source instead, pitched steeply and
+        levelled to its grasp pitch on the last stretch: its container stands so close to
+        the base that a stand-off behind the grasp puts the wrist nearer the shoulder than
+        the elbow can fold (``benchmarks/bench_expert_reach.py``). The jaw gap (105 mm open)
+        straddles the source (60 mm) on the way down.
+        """
+        p = self.params
+        pitch = p.left_pitch if arm == "left" else p.right_pitch
+        pos, yaw = self._grasp_pose(arm, name)
+        rot = grasp_rotation(yaw, pitch)
+        if arm == "left":
+            approach_rot = grasp_rotation(yaw, p.left_approach_pitch)
+            pre = pos + np.array([0.0, 0.0, p.pregrasp_distance])
+        else:
+            approach_rot = rot
+            pre = pos - p.pregrasp_distance * rot[:, 2] + np.array([0.0, 0.0, 0.03])
+        hover = pre + np.array([0.0, 0.0, p.hover_height])
+        return pos, rot, [(hover, approach_rot), (pre, approach_rot)]
 
     def _reach_and_grasp(self, arm: str, name: str, reach: Phase, grasp: Phase) -> Iterator:
         pos, rot, waypoints = self.reach_poses(arm, name)
-        for waypoint in waypoints:
-            yield from self._move(arm, waypoint, rot, reach)
+        for waypoint, waypoint_rot in waypoints:
+            yield from self._move(arm, waypoint, waypoint_rot, reach)
         yield from self._move(arm, pos, rot, reach)
         yield from self._gripper(arm, 1.0, grasp, hold=0.5)
 

@@ -5,23 +5,32 @@ PYTHON3 ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.diffpour-installed
+# The tested version of every dependency; see constraints.txt.
+PIP_INSTALL := $(PY) -m pip install -c constraints.txt
 
-.PHONY: venv test quickstart
+.PHONY: venv test quickstart lock
 
 venv: $(STAMP)
 
 # Re-run only when the package metadata changes; pip skips what is already installed.
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON3) -m venv $(VENV)
 	@if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1; then \
 		echo "CUDA GPU found: installing torch with CUDA"; \
-		$(PY) -m pip install torch; \
+		$(PIP_INSTALL) torch; \
 	else \
 		echo "no CUDA GPU: installing the CPU build torch==2.13.0"; \
-		$(PY) -m pip install torch==2.13.0; \
+		$(PIP_INSTALL) torch==2.13.0; \
 	fi
-	$(PY) -m pip install -e '.[dev]'
+	$(PIP_INSTALL) -e '.[dev]'
 	@touch $(STAMP)
+
+# After upgrading a dependency in .venv and passing the suite: record the new versions.
+lock:
+	@head -3 constraints.txt > constraints.txt.new
+	$(PY) -m pip freeze --exclude-editable | grep -v -i '^diffpour' \
+		| sed 's/^torch==\([^+]*\)+.*/torch==\1/' >> constraints.txt.new
+	mv constraints.txt.new constraints.txt
 
 test: $(STAMP)
 	$(PY) -m pytest

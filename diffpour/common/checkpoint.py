@@ -7,8 +7,8 @@ resolved (the record of what ran) and as composed, with its interpolations (to r
 run with overrides, e.g. another dataset path at evaluation).
 
 Writes go to a temporary file in the same directory, are flushed and fsync'ed, and then
-replace the target with ``os.replace``: a process killed at any moment leaves either the
-old or the new checkpoint, never a truncated one.
+replace the target with ``os.replace`` (:mod:`diffpour.common.atomic_write`): a process
+killed at any moment leaves either the old or the new checkpoint, never a truncated one.
 """
 
 from __future__ import annotations
@@ -25,9 +25,10 @@ from typing import Any
 
 import torch
 
+from diffpour.common.atomic_write import TMP_SUFFIX, atomic_open, fsync_dir, tmp_path_for
+
 FORMAT_NAME = "diffpour-checkpoint"
 FORMAT_VERSION = 1
-TMP_SUFFIX = ".tmp"
 
 # Fault injection for crash tests: "<marker path>:<n>" makes the n-th save of this process
 # create the marker file and stop (SIGSTOP) after part of the temporary file is written.
@@ -103,23 +104,6 @@ def _pause_marker_for_this_save() -> Path | None:
     return Path(marker) if int(nth) == _save_count else None
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def tmp_path_for(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
-
-
 def save_checkpoint(
     path: str | os.PathLike,
     config_yaml: str,
@@ -136,19 +120,9 @@ def save_checkpoint(
         "config_source_yaml": config_source_yaml,
         "state": state,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_path_for(path)
     marker = _pause_marker_for_this_save()
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, _PausingWriter(f, marker))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
+    with atomic_open(path, "wb") as f:
+        torch.save(payload, _PausingWriter(f, marker))
     return path
 
 
@@ -193,7 +167,7 @@ def link_or_copy(src: Path, dst: Path) -> None:
     except OSError:
         shutil.copyfile(src, tmp)
     os.replace(tmp, dst)
-    _fsync_dir(dst.parent)
+    fsync_dir(dst.parent)
 
 
 def remove_stale_tmp_files(directory: Path, max_age_s: float = 0.0) -> list[Path]:

@@ -9,6 +9,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from diffpour.common.atomic_write import atomic_open
+
 
 def _plain(value: Any) -> Any:
     """Numbers as JSON numbers (NaN/Inf as null), tensors and numpy scalars as floats."""
@@ -48,13 +50,9 @@ class JsonLogger:
         if self._file is not None:
             raise RuntimeError("truncate_after must be called before start()")
         kept = [r for r in self.read() if r.get(self.step_key, -1) <= step]
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
+        with atomic_open(self.path, "w") as f:
             for record in kept:
                 f.write(json.dumps(record) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
 
     def start(self) -> JsonLogger:
         self.path.parent.mkdir(parents=True, exist_ok=True)

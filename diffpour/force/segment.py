@@ -9,9 +9,6 @@ the dataset has ``data/phase``, the ground truth and the event-time errors),
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -24,6 +21,7 @@ import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from diffpour.common.atomic_write import atomic_write_json  # noqa: E402
 from diffpour.common.replay_buffer import ReplayBuffer  # noqa: E402
 from diffpour.force.plots import plot_key_events  # noqa: E402
 from diffpour.force.segmentation import (  # noqa: E402
@@ -34,19 +32,6 @@ from diffpour.force.segmentation import (  # noqa: E402
     resolve_phase_ids,
     segment_episode,
 )
-
-
-def write_json_atomic(path: Path, payload) -> None:
-    """Write JSON through a temp file and rename, so a crash leaves no half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def error_summary(errors: np.ndarray, names) -> dict:
@@ -103,7 +88,7 @@ def run_segmentation(cfg: DictConfig | dict, output_dir: str | Path) -> dict:
                 errors.append(error)
                 record["error_s"] = {n: (float(e) if np.isfinite(e) else None)
                                      for n, e in zip(truth.names, error, strict=True)}
-        write_json_atomic(out / "events" / f"episode_{i:04d}.json", record)
+        atomic_write_json(out / "events" / f"episode_{i:04d}.json", record)
         if cfg.get("plot", True):
             fig = plot_key_events(seg, episode["joint_torque"], seg_cfg.arm, seg_cfg.joint,
                                   truth, episode.get("phase"), title=f"episode {i}")
@@ -120,7 +105,7 @@ def run_segmentation(cfg: DictConfig | dict, output_dir: str | Path) -> dict:
     if errors:
         summary["event_time_error"] = error_summary(np.array(errors), ("motion_onset",
                                                     "pour_start", "pour_end"))
-    write_json_atomic(out / "events.json", summary)
+    atomic_write_json(out / "events.json", summary)
     return summary
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from diffpour.common.atomic_write import atomic_write_text
 from diffpour.common.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from diffpour.workspace import config_util  # noqa: F401  (registers the config resolvers)
 
@@ -102,12 +103,7 @@ class BaseWorkspace:
 
     def write_config(self) -> Path:
         """The resolved config of the run, beside its checkpoints."""
-        path = self.output_dir / CONFIG_FILE
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(self.config_yaml(), encoding="utf-8")
-        os.replace(tmp, path)
-        return path
+        return atomic_write_text(self.output_dir / CONFIG_FILE, self.config_yaml())
 
     def run(self) -> Any:
         raise NotImplementedError

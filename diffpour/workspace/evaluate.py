@@ -7,8 +7,6 @@ config stored in the checkpoint, so a checkpoint evaluates as it was trained.
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +14,7 @@ import torch
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from diffpour.common.atomic_write import atomic_write_json
 from diffpour.common.checkpoint import load_checkpoint
 from diffpour.env_runner.ablation_report import (
     find_sweep_runs,
@@ -150,9 +149,7 @@ def evaluate(eval_cfg: DictConfig, overrides: list[str]) -> dict[str, Any]:
     }
     # Rollout runners keep per-trial outcomes (subtasks, failure mode, seed, latency).
     log.update(getattr(runner, "last_summary", None) or {})
-    tmp = output_dir / (EVAL_LOG + ".tmp")
-    tmp.write_text(json.dumps(log, indent=2), encoding="utf-8")
-    os.replace(tmp, output_dir / EVAL_LOG)
+    atomic_write_json(output_dir / EVAL_LOG, log)
     return log
 
 

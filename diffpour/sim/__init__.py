@@ -1,6 +1,5 @@
-"""MuJoCo simulation of the dual-arm pouring task: assets, env, subtasks, expert, collection."""
+"""MuJoCo simulation of the dual-arm pouring task: assets, env, subtasks, expert, collection.
 
-import os
-
-# Headless rendering: must be chosen before mujoco is first imported anywhere in the process.
-os.environ.setdefault("MUJOCO_GL", "egl")
+Headless rendering (``MUJOCO_GL=egl`` unless set) is chosen in ``diffpour/__init__.py``, which
+runs before any module of this package.
+"""

@@ -22,20 +22,17 @@ and the expert's phase when one is driving (``set_phase``).
 
 from __future__ import annotations
 
+import math
 import os
+from dataclasses import dataclass, field
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco  # the rendering backend (MUJOCO_GL) is chosen in diffpour/__init__.py
+import numpy as np
 
-import math  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from diffpour.sim.grains import GrainCounts, count_grains  # noqa: E402
-from diffpour.sim.ik import ArmIK  # noqa: E402
-from diffpour.sim.scene import GRAIN_PARK_Z, SceneConfig, build_model  # noqa: E402
-from diffpour.sim.subtasks import SceneState, SubtaskThresholds, SubtaskTracker  # noqa: E402
+from diffpour.sim.grains import GrainCounts, count_grains
+from diffpour.sim.ik import ArmIK
+from diffpour.sim.scene import GRAIN_PARK_Z, SceneConfig, build_model
+from diffpour.sim.subtasks import SceneState, SubtaskThresholds, SubtaskTracker
 
 ARMS = ("left", "right")
 GRASPED = (("left", "source"), ("right", "target"))  # each arm and the container it grasps

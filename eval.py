@@ -17,7 +17,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from diffpour.env_runner.subtask_report import format_subtask_table
+from diffpour.analysis.subtask_report import format_subtask_table
 from diffpour.workspace import config_util  # noqa: F401  (registers the config resolvers)
 from diffpour.workspace.evaluate import evaluate, evaluate_sweep
 

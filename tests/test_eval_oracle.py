@@ -20,11 +20,11 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
+from diffpour.analysis.subtask_report import SUBTASKS
 from diffpour.common.checkpoint import load_checkpoint
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.env_runner.sim_pouring_runner import SimPouringRunner, make_pouring_env
-from diffpour.env_runner.subtask_report import SUBTASKS
 from diffpour.model.vision.crop_randomizer import CropRandomizer
 from diffpour.policy.diffusion_unet_hybrid_image_policy import execution_slice
 from diffpour.sim.collect import ATTRS_KEY, collect_demonstrations

@@ -2,7 +2,7 @@
 
 import json
 
-from diffpour.env_runner.study_report import main, study_row
+from diffpour.analysis.study_report import main, study_row
 
 
 def _write_run(tmp_path, name, minutes, successes):

@@ -3,8 +3,8 @@
 import pytest
 from launch_helpers import evaluate_sweep, read_log, run, tiny_overrides, train_py
 
+from diffpour.analysis.ablation_report import find_sweep_runs
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
-from diffpour.env_runner.ablation_report import find_sweep_runs
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,8 @@ from launch_helpers import (
     train_py,
 )
 
+from diffpour.analysis.ablation_report import find_sweep_runs
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
-from diffpour.env_runner.ablation_report import find_sweep_runs
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@
 #   python eval.py sweep_dir=multirun/...
 #
 # Training stops after training.max_train_minutes per variant; snapshots every 15 minutes
-# give each variant's learning curve (python -m diffpour.env_runner.study_report --curve).
+# give each variant's learning curve (python -m diffpour.analysis.study_report --curve).
 defaults:
   - cpu_small
   - override /task: sim_pouring

@@ -33,6 +33,12 @@ import numpy as np
 import torch
 import tqdm
 
+from diffpour.analysis.subtask_report import (
+    SUBTASKS,
+    failure_mode_counts,
+    format_subtask_table,
+    subtask_counts,
+)
 from diffpour.common.action_safety import ActionSafetyConfig, ActionSafetyFilter, combine_reports
 from diffpour.common.codecs import jpeg_codec
 from diffpour.dataset.derived_obs import derived_observation, is_derived
@@ -42,12 +48,6 @@ from diffpour.env_runner.base_runner import BaseRunner
 from diffpour.env_runner.env_workers import EnvWorkerPool
 from diffpour.env_runner.grasp_diagnostics import GraspTrace
 from diffpour.env_runner.grasp_diagnostics import summarize as summarize_grasps
-from diffpour.env_runner.subtask_report import (
-    SUBTASKS,
-    failure_mode_counts,
-    format_subtask_table,
-    subtask_counts,
-)
 from diffpour.force.gravity import check_torque_representation, torque_observation
 
 VIDEO_KEYS = ("camera_0", "camera_1", "camera_2")

@@ -14,13 +14,13 @@ import torch
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from diffpour.common.atomic_write import atomic_write_json
-from diffpour.common.checkpoint import load_checkpoint
-from diffpour.env_runner.ablation_report import (
+from diffpour.analysis.ablation_report import (
     find_sweep_runs,
     write_ablation_report,
     write_metrics_table,
 )
+from diffpour.common.atomic_write import atomic_write_json
+from diffpour.common.checkpoint import load_checkpoint
 from diffpour.workspace.base_workspace import config_from_checkpoint
 from diffpour.workspace.config_util import apply_obs_variant, instantiate, resolve_device
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import load_policy

@@ -6,9 +6,9 @@ training minutes, the sampled chunk error on validation episodes and the hold-st
 baseline). Rows of one run's snapshots make its learning curve (subtask rates against
 training minutes).
 
-    python -m diffpour.env_runner.study_report --out reports/study_sim_low_dim \\
+    python -m diffpour.analysis.study_report --out reports/study_sim_low_dim \\
         "relative, sample=outputs/.../eval_.../eval_log.json" ...
-    python -m diffpour.env_runner.study_report --out reports/curve --curve \\
+    python -m diffpour.analysis.study_report --out reports/curve --curve \\
         "multi_view_torque=runs/a/eval_15/eval_log.json,runs/a/eval_30/eval_log.json"
 """
 
@@ -24,7 +24,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from diffpour.env_runner.subtask_report import (  # noqa: E402
+from diffpour.analysis.subtask_report import (  # noqa: E402
     SUBTASK_TITLES,
     SUBTASKS,
     failure_mode_counts,

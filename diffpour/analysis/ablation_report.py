@@ -18,7 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from diffpour.env_runner.subtask_report import (  # noqa: E402
+from diffpour.analysis.subtask_report import (  # noqa: E402
     SUBTASK_TITLES,
     SUBTASKS,
     failure_mode_counts,

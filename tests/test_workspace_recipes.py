@@ -7,7 +7,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
-from diffpour.workspace.train_diffusion_unet_hybrid_workspace import build_policy
+from diffpour.policy.loading import build_policy
 
 REPO = Path(__file__).resolve().parents[1]
 COMPARISON = ("single_view", "multi_view", "multi_view_torque", "multi_view_residual_torque")
@@ -23,7 +23,7 @@ def test_sim_low_dim_sees_no_camera_and_predicts_relative_targets():
     cfg = _compose("+experiment=sim_low_dim")
     policy = build_policy(cfg)
     assert policy.rgb_keys == []
-    assert set(policy.obs_shapes) == {"robot_state", "joint_torque", "object_state"}
+    assert set(policy.obs_shapes) == {"robot_state", "joint_torque", "object_state", "ee_pose"}
     assert policy.action_representation == "relative"
     assert cfg.training.max_train_minutes is not None
     assert cfg.task.name == "sim_pouring"

@@ -1,7 +1,9 @@
 # @package _global_
-# Low-dimensional policy in the simulator (obs=low_dim: joint state, raw torque and the
-# containers' poses; no cameras), sized for a 2-core CPU: the first rung of the study in
-# reports/study_sim_low_dim.md, which lists what each setting measured.
+# Low-dimensional policy in the simulator (obs=low_dim_ee: joint state, raw torque, the
+# containers' poses and each hand's pose from forward kinematics; no cameras), sized for a
+# 2-core CPU: the first rung of the study in reports/study_sim_low_dim.md, which lists what
+# each setting measured (row B, with ee_pose, found the source in 6 of 20 trials where row A,
+# obs=low_dim, did in 1 of 20 with the same sampler; `obs=low_dim` gives row A's inputs).
 #
 #   python train.py +experiment=sim_low_dim
 #   python eval.py checkpoint=outputs/.../checkpoints/latest.ckpt
@@ -10,7 +12,7 @@
 # cosine schedule is sized by num_epochs, so keep the two consistent on another machine.
 defaults:
   - override /task: sim_pouring
-  - override /obs: low_dim
+  - override /obs: low_dim_ee
 
 exp_name: sim_low_dim
 

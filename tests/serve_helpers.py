@@ -1,5 +1,7 @@
-"""A tiny real policy to serve in the tests, and observations of its synthetic store."""
+"""A tiny real policy to serve in the tests, observations of its synthetic store, and
+helpers of the serving tests."""
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +12,7 @@ from omegaconf import OmegaConf
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+from diffpour.real_world.policy_client import PolicyClient
 from diffpour.workspace.config_util import apply_obs_variant
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import build_policy
 
@@ -51,3 +54,18 @@ def step_obs(rb, t: int) -> dict[str, np.ndarray]:
     obs = {key: np.asarray(rb[key][t]) for key in (*CAMERAS, "robot_state", "joint_torque")}
     obs["timestamp"] = np.float64(rb["timestamp"][t])
     return obs
+
+
+def episode(address, rb, start: int, steps: int = 6, secret=None) -> list[np.ndarray]:
+    """The action chunks of one episode on a new connection: reset, then ``steps``
+    observations from step ``start`` (on a server with a ``seed``, the same every time)."""
+    with PolicyClient(*address, timeout=30.0, secret=secret) as client:
+        client.reset()
+        return [client.act(step_obs(rb, start + t))[0] for t in range(steps)]
+
+
+def wait_for(condition, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "timed out waiting"
+        time.sleep(0.01)

@@ -10,27 +10,19 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
-from serve_helpers import step_obs, tiny_served_policy
+from serve_helpers import episode, tiny_served_policy
 
 from diffpour.real_world.fault_clients import BAD_KINDS, bad_client
-from diffpour.real_world.policy_client import PolicyClient
 from diffpour.real_world.policy_server import PolicyServer
 
 SECRET = "load test secret, 16+ bytes"
 BAD_CONNECTIONS = 210  # 30 of each kind
 GOOD_CLIENTS = 2
-STEPS = 6
 
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
     return tiny_served_policy(tmp_path_factory.mktemp("load"))
-
-
-def episode(address, secret, rb, start: int) -> list[np.ndarray]:
-    with PolicyClient(*address, timeout=30.0, secret=secret) as client:
-        client.reset()
-        return [client.act(step_obs(rb, start + t))[0] for t in range(STEPS)]
 
 
 @pytest.mark.parametrize("secret", [None, SECRET], ids=["loopback", "secret"])
@@ -39,7 +31,7 @@ def test_bad_clients_by_the_hundred_leave_good_ones_served(served, secret):
     with PolicyServer(policy, shape_meta, port=0, seed=7, secret=secret, max_connections=32,
                       auth_timeout_s=2.0) as server:
         address = server.address
-        quiet = [episode(address, secret, rb, 5 * i) for i in range(GOOD_CLIENTS)]
+        quiet = [episode(address, rb, 5 * i, secret=secret) for i in range(GOOD_CLIENTS)]
 
         replies: list = []
 
@@ -50,7 +42,7 @@ def test_bad_clients_by_the_hundred_leave_good_ones_served(served, secret):
 
         with ThreadPoolExecutor(8) as bad_pool, ThreadPoolExecutor(GOOD_CLIENTS) as good_pool:
             attacks = [bad_pool.submit(attack, i) for i in range(BAD_CONNECTIONS)]
-            loaded = [good_pool.submit(episode, address, secret, rb, 5 * i)
+            loaded = [good_pool.submit(episode, address, rb, 5 * i, secret=secret)
                       for i in range(GOOD_CLIENTS)]
             loaded = [f.result(timeout=120) for f in loaded]
             for f in attacks:
@@ -69,5 +61,5 @@ def test_bad_clients_by_the_hundred_leave_good_ones_served(served, secret):
             time.sleep(0.05)
         assert not server._connections
         assert len(server.sessions) == 0  # the good clients said bye
-        np.testing.assert_array_equal(np.stack(episode(address, secret, rb, 0)),
+        np.testing.assert_array_equal(np.stack(episode(address, rb, 0, secret=secret)),
                                       np.stack(quiet[0]))

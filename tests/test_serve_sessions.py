@@ -1,12 +1,11 @@
 """A session belongs to one connection: another one cannot resume or change it mid-request."""
 
 import threading
-import time
 
 import numpy as np
 import pytest
 import torch
-from serve_helpers import CAMERAS, IMAGE_HW, step_obs, tiny_served_policy
+from serve_helpers import CAMERAS, IMAGE_HW, step_obs, tiny_served_policy, wait_for
 
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
 from diffpour.real_world.policy_client import PolicyClient, PolicyServerError
@@ -38,13 +37,6 @@ def in_thread(results: dict, name: str, call) -> threading.Thread:
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
     return thread
-
-
-def wait_for(condition, timeout_s=20.0):
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, "timed out waiting"
-        time.sleep(0.01)
 
 
 def test_resume_from_another_connection_waits_for_the_request_in_progress(served):

@@ -12,9 +12,13 @@ its socket and raises :class:`PolicyConnectionError` (:class:`PolicyTimeoutError
 timeout); the request is NOT sent again, because an action chunk computed for an old
 observation must not reach the robot late. The next call connects again and, if a
 ``hello`` was done before, resumes the server-side session (its observation history)
-when the server still holds it (``client.resumed`` tells). Error replies of the server
-raise :class:`PolicyServerError` with the server's code and message; the connection stays
-open unless the server marks the error fatal.
+when the server still holds it (``client.resumed`` tells). A connection the server ended
+between two requests (its ``idle_timeout``, a shutdown or restart: the server sends nothing
+unasked but a last error before it closes) is noticed before the next request is sent, and
+that request goes out on a new connection (``client.reconnects`` counts them); a server that
+is not back yet raises :class:`PolicyConnectionError` ("cannot connect"). Error replies of the
+server raise :class:`PolicyServerError` with the server's code and message; the connection
+stays open unless the server marks the error fatal.
 
 With a shared ``secret`` every connection starts with the handshake of :mod:`.frame_auth`
 and every frame carries an HMAC tag. The client refuses a server that cannot prove it holds
@@ -26,6 +30,7 @@ the same secret, or that runs without one: actions must come from the policy ser
 
 from __future__ import annotations
 
+import select
 import socket
 import time
 from collections.abc import Mapping
@@ -78,7 +83,9 @@ class PolicyClient:
         self.server_info: dict[str, Any] | None = None
         self.session: str | None = None
         self.resumed = False
+        self.reconnects = 0
         self._sock: socket.socket | None = None
+        self._connected_before = False
         self._next_id = 0
 
     # ------------------------------------------------------------------ connection
@@ -103,6 +110,8 @@ class PolicyClient:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.settimeout(self.timeout)
         self._sock = sock
+        self.reconnects += self._connected_before
+        self._connected_before = True
         if self._secret is not None:
             self._authenticate()
         if self.session is not None:
@@ -133,7 +142,9 @@ class PolicyClient:
 
     def close(self) -> None:
         """End the session on the server (best effort) and close the connection."""
+        self._drop_if_ended_by_server()  # no new connection just to say bye
         if self._sock is None:
+            self.session = None
             return
         try:
             self._request("bye")
@@ -141,6 +152,21 @@ class PolicyClient:
             pass
         self._drop_connection()
         self.session = None
+
+    def _drop_if_ended_by_server(self) -> None:
+        """Drop the connection when the server has ended it since the last reply.
+
+        Between replies the server sends nothing but a last error before it closes, so a
+        connection with anything to read (that error, or the end of the stream) is over.
+        """
+        if self._sock is None:
+            return
+        try:
+            readable, _, _ = select.select([self._sock], [], [], 0)
+        except (OSError, ValueError):  # a socket that broke meanwhile
+            readable = [self._sock]
+        if readable:
+            self._drop_connection()
 
     def _drop_connection(self) -> None:
         if self._sock is not None:
@@ -162,6 +188,7 @@ class PolicyClient:
         arrays: Mapping[str, Any] | None = None,
         timeout: float | None = None,
     ) -> wire.Message:
+        self._drop_if_ended_by_server()
         self.connect()
         self._next_id += 1
         request_id = self._next_id

@@ -33,7 +33,17 @@ units): ``obs_out_of_range``, what the robot side's watchdog holds position on.
 
 Every problem gets an ``error`` reply ``{"code", "message", "fatal"}``; only a fatal one
 (bad frame prefix, oversized or truncated frame, failed authentication, a session taken over
-by another connection) closes the connection. Other clients are never affected.
+by another connection, a missed deadline, the server shutting down) closes the connection.
+Other clients are never affected.
+
+Deadlines, so that no peer holds one of the ``max_connections`` slots by saying nothing or
+trickling bytes: a connection's first whole frame must be in within ``handshake_timeout_s``
+(5 s) of connecting (``handshake_timeout``); with a secret it must also have authenticated (the
+``auth`` frame, then a frame with a valid tag) within ``auth_timeout_s`` (``auth_timeout``);
+a frame, once its first byte is in, must be complete within ``frame_timeout_s``
+(``frame_timeout``; before a handshake deadline, that one); a connection that sends no frame
+for ``idle_timeout_s`` (60 s; None: never) is closed (``idle_timeout``); the session stays,
+and :class:`~.policy_client.PolicyClient` reconnects and resumes it on its next call.
 
 Access: the server binds loopback by default. Any other address needs a shared ``secret``
 (every connection authenticates, every frame carries an HMAC tag: :mod:`.frame_auth`), or
@@ -76,6 +86,16 @@ MAX_SEED = 2**63 - 1
 # Before a peer has authenticated, only a small handshake frame is read from it.
 PRE_AUTH_MAX_FRAME_BYTES = 64 * 1024
 SESSION_REQUESTS = ("hello", "reset", "act", "bye")
+
+
+@dataclass(frozen=True)
+class Deadline:
+    """What a connection must have done by ``at`` (``time.monotonic()``), else it is closed
+    with a fatal ``code`` error."""
+
+    at: float
+    code: str
+    message: str
 
 
 class RequestError(Exception):
@@ -122,6 +142,14 @@ def obs_format(specs: list[ObsSpec]) -> dict[str, dict[str, Any]]:
 
 def _fmt(shape) -> str:
     return "(" + ", ".join(str(d) for d in shape) + ")"
+
+
+def _brief(values: np.ndarray, limit: int = 16) -> str:
+    """Values for a one-line error message: all of them when few, else their count."""
+    values = np.asarray(values)
+    if values.size <= limit:
+        return str(values.tolist())
+    return f"{values.size} values of shape {_fmt(values.shape)}"
 
 
 @dataclass
@@ -183,8 +211,11 @@ def check_observation(arrays: Mapping[str, np.ndarray], specs: list[ObsSpec]) ->
             if array.dtype == np.bool_:
                 raise fail(f"observation '{spec.key}': expected real numbers, found bool")
             values = array.astype(np.float32)
-            if not np.isfinite(values).all():
-                raise fail(f"observation '{spec.key}' holds NaN or Inf: {values.tolist()}")
+            finite = np.isfinite(values)
+            if not finite.all():
+                where = tuple(int(i) for i in np.argwhere(~finite)[0])
+                raise fail(f"observation '{spec.key}' holds NaN or Inf ({int((~finite).sum())} "
+                           f"value(s), the first at index {where}): {_brief(values)}")
             steps[spec.key] = values
     timestamps = None
     if TIMESTAMP_KEY in arrays:
@@ -192,10 +223,10 @@ def check_observation(arrays: Mapping[str, np.ndarray], specs: list[ObsSpec]) ->
         if len(ts) != n_steps or not np.isfinite(ts).all():
             raise fail(
                 f"observation 'timestamp': expected {n_steps} finite value(s) (one per step), "
-                f"found {arrays[TIMESTAMP_KEY].tolist()}"
+                f"found {_brief(arrays[TIMESTAMP_KEY])}"
             )
         if (np.diff(ts) < 0).any():
-            raise fail(f"observation 'timestamp' of a history must not decrease: {ts.tolist()}")
+            raise fail(f"observation 'timestamp' of a history must not decrease: {_brief(ts)}")
         timestamps = ts
     known = {s.key for s in specs} | {TIMESTAMP_KEY}
     ignored = sorted(k for k in arrays if k not in known)
@@ -423,6 +454,8 @@ class PolicyServer:
         insecure: bool = False,
         auth_timeout_s: float = 5.0,
         obs_range_margin: float | None = 1.0,
+        handshake_timeout_s: float = 5.0,
+        idle_timeout_s: float | None = 60.0,
     ):
         self.secret = None if secret is None else frame_auth.check_secret(secret)
         if self.secret is None and not is_loopback(host):
@@ -438,7 +471,16 @@ class PolicyServer:
         if obs_range_margin is not None and not obs_range_margin >= 0:
             raise ValueError(f"obs_range_margin must be >= 0 or None, found {obs_range_margin!r}")
         self.obs_range_margin = obs_range_margin
+        for setting, value in (("auth_timeout_s", auth_timeout_s),
+                               ("frame_timeout_s", frame_timeout_s),
+                               ("handshake_timeout_s", handshake_timeout_s)):
+            if not value > 0:
+                raise ValueError(f"{setting} must be > 0, found {value!r}")
+        if idle_timeout_s is not None and not idle_timeout_s > 0:
+            raise ValueError(f"idle_timeout_s must be > 0 or None, found {idle_timeout_s!r}")
         self.auth_timeout_s = float(auth_timeout_s)
+        self.handshake_timeout_s = float(handshake_timeout_s)
+        self.idle_timeout_s = None if idle_timeout_s is None else float(idle_timeout_s)
         self.torque_representation = check_torque_representation(torque_representation)
         self.policy = policy.eval()
         self.shape_meta = to_plain(shape_meta)
@@ -633,40 +675,82 @@ class PolicyServer:
         PolicyServer._drain(conn, 1 << 20, timeout_s=0.2)
         conn.close()
 
+    def _deadlines(self, accepted: float) -> dict[str, Deadline]:
+        """What a new connection must have done by when (see the module doc)."""
+        deadlines = {"handshake": Deadline(
+            accepted + self.handshake_timeout_s, "handshake_timeout",
+            f"no complete frame within handshake_timeout_s={self.handshake_timeout_s} of "
+            "connecting",
+        )}
+        if self.secret is not None:
+            deadlines["auth"] = Deadline(
+                accepted + self.auth_timeout_s, "auth_timeout",
+                f"not authenticated within auth_timeout_s={self.auth_timeout_s} of connecting "
+                "(an 'auth' frame, then a frame with a valid tag)",
+            )
+        return deadlines
+
     def _serve_connection(self, conn: socket.socket, conn_id: int, peer) -> None:
         log.info("connection %d from %s:%d", conn_id, *peer[:2])
         session = None  # created at the first (authenticated) request that needs one
+        auth = None
+        pending = self._deadlines(time.monotonic())
+        last_frame = time.monotonic()
         try:
-            auth = None
-            if self.secret is not None:
-                auth = self._authenticate(conn, conn_id)
-                if auth is None:
-                    return
-            # An authenticated peer must prove itself (a valid tag) within auth_timeout_s.
-            prove_by = time.monotonic() + self.auth_timeout_s if auth else None
+            conn.settimeout(self.frame_timeout_s)  # for the replies; frames have deadlines
             while not self._stop.is_set():
-                if prove_by is not None and time.monotonic() > prove_by:
-                    self._send_error(conn, None, "auth_timeout", "no authenticated frame within "
-                                     f"auth_timeout_s={self.auth_timeout_s}", True, auth)
+                now = time.monotonic()
+                due = min(pending.values(), key=lambda d: d.at, default=None)
+                if due is None and self.idle_timeout_s is not None:
+                    due = Deadline(last_frame + self.idle_timeout_s, "idle_timeout",
+                                   f"no request within idle_timeout_s={self.idle_timeout_s}")
+                if due is not None and now >= due.at:
+                    log.warning("connection %d: %s: %s", conn_id, due.code, due.message)
+                    self._send_error(conn, None, due.code, due.message, True, auth)
+                    self._drain(conn, PRE_AUTH_MAX_FRAME_BYTES, timeout_s=0.2)
                     break
-                readable, _, _ = select.select([conn], [], [], POLL_S)
+                wait = POLL_S if due is None else min(POLL_S, due.at - now)
+                readable, _, _ = select.select([conn], [], [], wait)
                 if not readable:
                     continue
-                conn.settimeout(self.frame_timeout_s if prove_by is None else self.auth_timeout_s)
+                before_auth = self.secret is not None and auth is None
+                limit = PRE_AUTH_MAX_FRAME_BYTES if before_auth else self.max_frame_bytes
+                # A frame, once begun, must be in whole within frame_timeout_s (and before any
+                # pending deadline): bytes trickled in one by one do not keep it open.
+                frame_due = min(
+                    [Deadline(now + self.frame_timeout_s, "frame_timeout",
+                              f"frame not complete within frame_timeout_s={self.frame_timeout_s}"),
+                     *pending.values()],
+                    key=lambda d: d.at,
+                )
                 try:
                     msg = wire.recv_message(
-                        conn, self.max_frame_bytes, self.max_header_bytes, auth=auth
+                        conn, limit, min(limit, self.max_header_bytes), auth=auth,
+                        deadline=frame_due.at,
                     )
+                except TimeoutError:
+                    continue
                 except wire.ConnectionClosed:
                     break
                 except wire.WireError as exc:
-                    log.warning("connection %d: %s: %s", conn_id, exc.code, exc.message)
-                    self._send_error(conn, exc.request_id, exc.code, exc.message, exc.fatal, auth)
-                    if exc.fatal:
-                        self._drain(conn, self.max_frame_bytes)
+                    code, message = exc.code, exc.message
+                    if code == "truncated_frame" and message.startswith("timed out"):
+                        code, message = frame_due.code, f"{frame_due.message} ({message})"
+                    log.warning("connection %d: %s: %s", conn_id, code, message)
+                    fatal = exc.fatal or before_auth
+                    self._send_error(conn, exc.request_id, code, message, fatal, auth)
+                    if fatal:
+                        self._drain(conn, limit)
                         break
                     continue
-                prove_by = None
+                last_frame = time.monotonic()
+                pending.pop("handshake", None)
+                if before_auth:
+                    auth = self._authenticate(conn, conn_id, msg)
+                    if auth is None:
+                        break
+                    continue
+                pending.pop("auth", None)
                 received = time.perf_counter()
                 if session is None and msg.type in SESSION_REQUESTS:
                     session = self.sessions.create(owner=conn_id)
@@ -678,6 +762,9 @@ class PolicyServer:
                     break
                 if close:
                     break
+            else:  # shutdown: say so, so that the client knows why the connection ends
+                self._send_error(conn, None, "server_shutdown", "the policy server is shutting "
+                                 "down; reconnect when it is back", True, auth)
         except (OSError, ValueError) as exc:  # peer reset, or the socket closed at shutdown
             log.info("connection %d ended: %s", conn_id, exc)
         finally:
@@ -688,13 +775,12 @@ class PolicyServer:
             conn.close()
             log.info("connection %d closed", conn_id)
 
-    def _authenticate(self, conn: socket.socket, conn_id: int) -> frame_auth.FrameAuth | None:
-        """The handshake of :mod:`.frame_auth`; None when the peer failed it (then close)."""
-        conn.settimeout(self.auth_timeout_s)
-        request_id = None
+    def _authenticate(
+        self, conn: socket.socket, conn_id: int, msg: wire.Message
+    ) -> frame_auth.FrameAuth | None:
+        """Answer the handshake frame ``msg`` (:mod:`.frame_auth`); None when the peer failed
+        it (then close)."""
         try:
-            msg = wire.recv_message(conn, PRE_AUTH_MAX_FRAME_BYTES, PRE_AUTH_MAX_FRAME_BYTES)
-            request_id = msg.id
             if msg.type != "auth":
                 raise RequestError(
                     "auth_required",
@@ -705,21 +791,15 @@ class PolicyServer:
                 nonce = frame_auth.parse_nonce(msg.fields.get("client_nonce"), "client_nonce")
             except ValueError as exc:
                 raise RequestError("bad_request", str(exc)) from None
-        except wire.ConnectionClosed:
-            return None
-        except TimeoutError:
-            self._send_error(conn, None, "auth_timeout",
-                             f"no 'auth' frame within auth_timeout_s={self.auth_timeout_s}", True)
-            return None
-        except (wire.WireError, RequestError) as exc:
+        except RequestError as exc:
             log.warning("connection %d refused: %s: %s", conn_id, exc.code, exc.message)
-            self._send_error(conn, request_id, exc.code, exc.message, True)
+            self._send_error(conn, msg.id, exc.code, exc.message, True)
             self._drain(conn, PRE_AUTH_MAX_FRAME_BYTES)
             return None
         server_nonce = frame_auth.new_nonce()
         auth = frame_auth.FrameAuth(self.secret, nonce, server_nonce, side="server")
         fields = {"server_nonce": server_nonce.hex(), "proof": auth.proof().hex()}
-        wire.send_message(conn, "auth", fields, request_id=request_id)
+        wire.send_message(conn, "auth", fields, request_id=msg.id)
         return auth
 
     @staticmethod

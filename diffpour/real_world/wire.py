@@ -27,6 +27,7 @@ import json
 import math
 import socket
 import struct
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -42,6 +43,8 @@ DEFAULT_MAX_FRAME_BYTES = 64 * 1024 * 1024
 DEFAULT_MAX_HEADER_BYTES = 1024 * 1024
 MAX_ARRAYS = 256
 MAX_NDIM = 8
+# First receive buffer of a frame part; larger parts grow it as their bytes arrive.
+RECV_CHUNK_BYTES = 64 * 1024
 
 # Wire name -> numpy dtype (always little-endian on the wire).
 ALLOWED_DTYPES: dict[str, np.dtype] = {
@@ -147,13 +150,28 @@ def send_message(
             sock.sendall(buffer)
 
 
-def _recv_exact(sock: socket.socket, n: int, what: str, at_frame_start: bool = False) -> bytearray:
-    buffer = bytearray(n)
-    view = memoryview(buffer)
+def _recv_exact(
+    sock: socket.socket,
+    n: int,
+    what: str,
+    at_frame_start: bool = False,
+    deadline: float | None = None,
+) -> bytearray:
+    """``n`` bytes; with a ``deadline`` (``time.monotonic()``) they must all be in by then.
+
+    The buffer grows as bytes arrive (doubling from :data:`RECV_CHUNK_BYTES`): a length
+    announced by a peer costs memory only once the peer has sent that much.
+    """
+    buffer = bytearray(min(n, RECV_CHUNK_BYTES))
     got = 0
     while got < n:
+        if got == len(buffer):
+            buffer.extend(bytes(min(len(buffer), n - got)))
+        if deadline is not None:
+            sock.settimeout(max(deadline - time.monotonic(), 1e-6))
         try:
-            k = sock.recv_into(view[got:], n - got)
+            with memoryview(buffer) as view, view[got:] as free:
+                k = sock.recv_into(free)
         except TimeoutError:
             if at_frame_start and got == 0:
                 raise
@@ -203,6 +221,8 @@ def _parse_header(raw: bytes) -> dict[str, Any]:
         header = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise WireError("bad_header", f"header is not UTF-8 JSON ({exc})", fatal=False) from None
+    except RecursionError:
+        raise WireError("bad_header", "header JSON is nested too deeply", fatal=False) from None
     if not isinstance(header, dict):
         raise WireError(
             "bad_header", f"header must be a JSON object, found {type(header).__name__}", False
@@ -287,27 +307,37 @@ def recv_message(
     max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
     max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES,
     auth: FrameAuth | None = None,
+    deadline: float | None = None,
 ) -> Message:
     """Read and check one frame (and its tag, when ``auth`` is given).
 
     Raises :class:`ConnectionClosed` when the peer closed the connection before a frame,
-    ``TimeoutError`` when the socket's timeout passed before a frame began, and
-    :class:`WireError` for a bad frame (``fatal`` says whether the stream is still in step).
-    The arrays share one writable receive buffer (no copy).
+    ``TimeoutError`` when the socket's timeout (or ``deadline``) passed before a frame began,
+    and :class:`WireError` for a bad frame (``fatal`` says whether the stream is still in
+    step). ``deadline`` (``time.monotonic()``): the whole frame must be in by then, however
+    its bytes trickle in (the socket's own timeout is restored afterwards); without it each
+    read waits up to the socket's timeout. The arrays share one writable receive buffer (no
+    copy).
     """
-    prefix = _recv_exact(sock, PREFIX.size, "frame prefix", at_frame_start=True)
-    header_bytes, payload_bytes = _check_prefix(bytes(prefix), max_frame_bytes, max_header_bytes)
-    raw_header = _recv_exact(sock, header_bytes, "frame header")
-    payload = _recv_exact(sock, payload_bytes, "frame payload")
-    if auth is not None:
-        tag = _recv_exact(sock, TAG_BYTES, "frame tag")
-        if not auth.verify((prefix, raw_header, payload), bytes(tag)):
-            raise WireError(
-                "bad_tag",
-                "the frame's HMAC tag does not verify: wrong secret, or the frame was altered, "
-                "replayed or reordered",
-                fatal=True,
-            )
+    timeout = sock.gettimeout()
+    try:
+        prefix = _recv_exact(sock, PREFIX.size, "frame prefix", True, deadline)
+        header_bytes, payload_bytes = _check_prefix(
+            bytes(prefix), max_frame_bytes, max_header_bytes
+        )
+        raw_header = _recv_exact(sock, header_bytes, "frame header", deadline=deadline)
+        payload = _recv_exact(sock, payload_bytes, "frame payload", deadline=deadline)
+        tag = None if auth is None else _recv_exact(sock, TAG_BYTES, "frame tag", deadline=deadline)
+    finally:
+        if deadline is not None:
+            sock.settimeout(timeout)
+    if auth is not None and not auth.verify((prefix, raw_header, payload), bytes(tag)):
+        raise WireError(
+            "bad_tag",
+            "the frame's HMAC tag does not verify: wrong secret, or the frame was altered, "
+            "replayed or reordered",
+            fatal=True,
+        )
     # The whole frame is in: from here on a bad frame leaves the stream in step.
     header = _parse_header(bytes(raw_header))
     specs = _array_specs(header, payload_bytes)

@@ -27,10 +27,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from diffpour.common.checkpoint import load_checkpoint  # noqa: E402
+from diffpour.common.config import apply_obs_variant, instantiate  # noqa: E402
 from diffpour.env_runner.offline_eval import OfflineActionErrorRunner  # noqa: E402
-from diffpour.workspace.base_workspace import config_from_checkpoint  # noqa: E402
-from diffpour.workspace.config_util import apply_obs_variant, instantiate  # noqa: E402
-from diffpour.workspace.train_diffusion_unet_hybrid_workspace import load_policy  # noqa: E402
+from diffpour.policy.loading import config_from_checkpoint, load_policy  # noqa: E402
 
 SCHEDULERS = {"ddpm": "ddpm.yaml", "ddim": "ddim.yaml"}
 

@@ -43,13 +43,14 @@ import tqdm
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from diffpour.common.config import apply_obs_variant
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
+from diffpour.policy.loading import build_policy
 from diffpour.real_world import frame_auth, wire
 from diffpour.real_world.fault_clients import BAD_KINDS, bad_client
 from diffpour.real_world.policy_client import PolicyClient
 from diffpour.real_world.policy_server import PolicyServer
-from diffpour.workspace.config_util import apply_obs_variant, resolve_device
-from diffpour.workspace.train_diffusion_unet_hybrid_workspace import build_policy
+from diffpour.workspace.config_util import resolve_device
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 CAMERAS = ("camera_0", "camera_1", "camera_2")

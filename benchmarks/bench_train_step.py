@@ -17,6 +17,16 @@ moves the loss. A batch is drawn once from a synthetic dataset in the kuka_pouri
 (3 cameras at 240x320, resized by the dataset to the preset's image size) and reused, so data
 loading is not part of the figure. On a CPU the thesis preset runs at batch 8 unless
 ``--batch-size`` says otherwise (at 64 it needs ~20 GB).
+
+``--warmup N`` runs N untimed steps first (default 1); ``--max-seconds S`` stops timing a
+setting once its timed steps took S seconds (``--steps`` stays the upper bound), so a run on
+unknown hardware fits a time limit; ``--no-baseline`` times only the settings named (no
+float32 run first, no speed-up); ``--json PATH`` writes the results. On CUDA each result also
+has the device's name and ``torch.cuda.max_memory_allocated`` / ``max_memory_reserved``:
+
+    python benchmarks/bench_train_step.py --device cuda --presets thesis --batch-size 64 \
+        --mixed-precision bf16 --channels-last off --no-baseline --warmup 3 --steps 1000 \
+        --max-seconds 60 --json train_bf16.json
 """
 
 from __future__ import annotations
@@ -48,15 +58,16 @@ def _mem_available_gib() -> float:
 def measure(
     preset: str, steps: int, batch_size: int | None, threads: int | None, extra: list[str],
     device_name: str = "cpu", mixed_precision: str = "no", channels_last: str = "off",
+    warmup: int = 1, max_seconds: float | None = None,
 ) -> dict:
     import torch
     from hydra import compose, initialize_config_dir
     from torch.utils.data import DataLoader
 
+    from diffpour.common.config import instantiate
     from diffpour.common.precision import autocast
     from diffpour.common.pytorch_util import to_device
     from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
-    from diffpour.workspace.config_util import instantiate
     from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
         TrainDiffusionUnetHybridWorkspace,
     )
@@ -99,7 +110,9 @@ def measure(
         model.train()
         n_params = sum(p.numel() for p in model.parameters())
         step_times, ema_times, losses = [], [], []
-        for i in range(steps + 1):  # the first step warms up allocators and kernels
+        timed = 0.0
+        # the first steps (untimed) warm up allocators and kernels
+        for i in range(warmup + steps):
             sync()
             start = time.perf_counter()
             with autocast(workspace.mixed_precision, device):
@@ -113,12 +126,16 @@ def measure(
             sync()
             end = time.perf_counter()
             losses.append(loss.item())
-            if i > 0:
+            if i >= warmup:
                 step_times.append(mid - start)
                 ema_times.append(end - mid)
+                timed += end - start
             print(f"{preset} {mixed_precision}/channels_last={channels_last} step {i}: "
                   f"{mid - start:.3f} s (+ EMA {end - mid:.3f} s)", file=sys.stderr, flush=True)
+            if max_seconds is not None and step_times and timed >= max_seconds:
+                break
     step_times.sort()
+    cuda = device.type == "cuda"
     return {
         "preset": " ".join([preset, *extra]),
         "mixed_precision": mixed_precision,
@@ -131,14 +148,18 @@ def measure(
         "down_dims": list(cfg.policy.down_dims),
         "parameters": n_params,
         "torch_threads": torch.get_num_threads(),
-        "timed_steps": steps,
+        "warmup_steps": warmup,
+        "timed_steps": len(step_times),
         "step_s_median": step_times[len(step_times) // 2],
         "step_s_min": step_times[0],
+        "step_s_p90": step_times[min(len(step_times) - 1, round(0.9 * (len(step_times) - 1)))],
         "ema_s_median": sorted(ema_times)[len(ema_times) // 2],
         "device": str(device),
+        "device_name": torch.cuda.get_device_name(device) if cuda else "cpu",
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
-        "peak_gpu_gib": (torch.cuda.max_memory_allocated(device) / 2**30
-                         if device.type == "cuda" else None),
+        "peak_gpu_gib": torch.cuda.max_memory_allocated(device) / 2**30 if cuda else None,
+        "peak_gpu_reserved_gib": (torch.cuda.max_memory_reserved(device) / 2**30
+                                  if cuda else None),
     }
 
 
@@ -146,6 +167,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["cpu_small", "thesis"])
     parser.add_argument("--steps", type=int, default=None, help="timed steps per preset")
+    parser.add_argument("--warmup", type=int, default=1, help="untimed steps first")
+    parser.add_argument("--max-seconds", type=float, default=None,
+                        help="stop timing a setting once its timed steps took this long")
+    parser.add_argument("--no-baseline", action="store_true",
+                        help="time only the settings named (no float32 baseline run first)")
+    parser.add_argument("--json", default=None, help="write the results to this file")
     parser.add_argument("--batch-size", type=int, default=None,
                         help="override the preset's (default on a CPU: thesis 8)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -166,21 +193,23 @@ def main() -> None:
         if batch_size is None and args.device == "cpu":
             batch_size = CPU_BATCH_SIZE.get(preset)
         result = measure(preset, steps, batch_size, args.threads, args.override, args.device,
-                         args.mixed_precision[0], args.channels_last[0])
+                         args.mixed_precision[0], args.channels_last[0], args.warmup,
+                         args.max_seconds)
         print(json.dumps(result))
         return
 
     settings = [(mp, cl) for mp in args.mixed_precision for cl in args.channels_last]
-    settings = [BASELINE] + [s for s in settings if s != BASELINE]
+    if not args.no_baseline:
+        settings = [BASELINE] + [s for s in settings if s != BASELINE]
     print(f"MemAvailable before: {_mem_available_gib():.1f} GiB", file=sys.stderr)
     results = []
     for preset in args.presets:
         for mixed_precision, channels_last in settings:
             cmd = [sys.executable, __file__, "--child", "--presets", preset,
                    "--device", args.device, "--mixed-precision", mixed_precision,
-                   "--channels-last", channels_last]
+                   "--channels-last", channels_last, "--warmup", str(args.warmup)]
             for flag, value in (("--steps", args.steps), ("--batch-size", args.batch_size),
-                                ("--threads", args.threads)):
+                                ("--threads", args.threads), ("--max-seconds", args.max_seconds)):
                 if value is not None:
                     cmd += [flag, str(value)]
             for override in args.override:
@@ -190,8 +219,9 @@ def main() -> None:
             result = json.loads(out.strip().splitlines()[-1])
             if (mixed_precision, channels_last) == BASELINE:
                 baseline = result
-            result["speedup_vs_fp32"] = baseline["step_s_median"] / result["step_s_median"]
-            result["loss0_diff_vs_fp32"] = result["loss0"] - baseline["loss0"]
+            if not args.no_baseline:
+                result["speedup_vs_fp32"] = baseline["step_s_median"] / result["step_s_median"]
+                result["loss0_diff_vs_fp32"] = result["loss0"] - baseline["loss0"]
             results.append(result)
 
     print(f"{'preset':<24} {'precision':>9} {'ch.last':>7} {'batch':>5} {'image':>9} "
@@ -199,11 +229,16 @@ def main() -> None:
           f"{'loss0':>8}")
     for r in results:
         image = "x".join(str(v) for v in r["image_shape"][1:])
+        speedup = f"{r['speedup_vs_fp32']:>6.2f}x" if "speedup_vs_fp32" in r else f"{'-':>7}"
+        gpu = f"  peak GPU {r['peak_gpu_gib']:.2f} GiB" if r.get("peak_gpu_gib") else ""
         print(f"{r['preset']:<24} {r['mixed_precision']:>9} {r['channels_last']:>7} "
               f"{r['batch_size']:>5} {image:>9} {r['parameters']:>12,} "
-              f"{r['step_s_median']:>8.2f} {r['speedup_vs_fp32']:>6.2f}x "
-              f"{r['ema_s_median']:>7.2f} {r['peak_rss_gib']:>12.2f} {r['loss0']:>8.4f}")
+              f"{r['step_s_median']:>8.3f} {speedup} "
+              f"{r['ema_s_median']:>7.3f} {r['peak_rss_gib']:>12.2f} {r['loss0']:>8.4f}{gpu}")
     print(json.dumps(results, indent=2))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ task_name: ${task.name}
 exp_name: default
 
 # The task lists every key it provides; the obs variant picks some of them. train.py and
-# eval.py fill this in as task.shape_meta restricted to obs.keys (config_util.apply_obs_variant).
+# eval.py fill this in as task.shape_meta restricted to obs.keys (diffpour.common.config.apply_obs_variant).
 shape_meta: ???
 
 horizon: 8

@@ -9,12 +9,12 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from diffpour.common.config import apply_obs_variant
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+from diffpour.policy.loading import build_policy
 from diffpour.real_world.policy_client import PolicyClient
-from diffpour.workspace.config_util import apply_obs_variant
-from diffpour.workspace.train_diffusion_unet_hybrid_workspace import build_policy
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 IMAGE_HW = (24, 32)

@@ -10,12 +10,12 @@ from launch_helpers import compose_train_config, tiny_overrides
 from torch.utils.data import DataLoader, RandomSampler
 
 from diffpour.common import batch_shard
+from diffpour.common.config import instantiate
 from diffpour.common.distributed import DistInfo, info_from_env
 from diffpour.common.rank_sampler import RankBatchSampler, split_rows
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
-from diffpour.workspace.config_util import instantiate
+from diffpour.policy.loading import build_policy
 from diffpour.workspace.launchers import check_command_line
-from diffpour.workspace.train_diffusion_unet_hybrid_workspace import build_policy
 
 
 def test_ranks_come_from_torchruns_variables_and_bad_ones_are_named():

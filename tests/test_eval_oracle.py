@@ -22,16 +22,16 @@ from hydra.core.global_hydra import GlobalHydra
 
 from diffpour.analysis.subtask_report import SUBTASKS
 from diffpour.common.checkpoint import load_checkpoint
+from diffpour.common.config import apply_obs_variant, instantiate
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.env_runner.sim_pouring_runner import SimPouringRunner, make_pouring_env
 from diffpour.model.vision.crop_randomizer import CropRandomizer
 from diffpour.policy.diffusion_unet_hybrid_image_policy import execution_slice
+from diffpour.policy.loading import config_from_checkpoint
 from diffpour.sim.collect import ATTRS_KEY, collect_demonstrations
 from diffpour.sim.pouring_env import PouringEnv
 from diffpour.sim.subtasks import FAILURES
-from diffpour.workspace.base_workspace import config_from_checkpoint
-from diffpour.workspace.config_util import apply_obs_variant, instantiate
 from diffpour.workspace.evaluate import evaluate
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     TrainDiffusionUnetHybridWorkspace,

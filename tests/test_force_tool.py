@@ -8,11 +8,11 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
+from diffpour.common.config import apply_obs_variant, instantiate
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.force.gravity import default_model, residual_torque, tool_model
 from diffpour.force.tool import SIM_GRIPPER, Tool, parse_tools
-from diffpour.workspace.config_util import apply_obs_variant, instantiate
 
 REPO = Path(__file__).resolve().parents[1]
 LAB_TOOL = {"mass": 1.7, "com": [0.01, -0.02, 0.09], "inertia": [0.004, 0.005, 0.003],

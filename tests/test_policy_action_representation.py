@@ -23,8 +23,8 @@ from diffpour.model.common.action_representation import (
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
 from diffpour.model.vision.multi_image_obs_encoder import MultiImageObsEncoder
 from diffpour.policy.diffusion_unet_hybrid_image_policy import DiffusionUnetHybridImagePolicy
+from diffpour.policy.loading import config_from_checkpoint
 from diffpour.real_world.policy_server import load_policy_from_checkpoint
-from diffpour.workspace.base_workspace import config_from_checkpoint
 from diffpour.workspace.evaluate import evaluate
 
 REPO = Path(__file__).resolve().parents[1]

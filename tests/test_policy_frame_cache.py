@@ -14,7 +14,7 @@ from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinear
 from diffpour.model.vision.multi_image_obs_encoder import MultiImageObsEncoder
 from diffpour.model.vision.spatial_softmax import SpatialSoftmax
 from diffpour.policy.diffusion_unet_hybrid_image_policy import DiffusionUnetHybridImagePolicy
-from diffpour.workspace.train_diffusion_unet_hybrid_workspace import build_policy
+from diffpour.policy.loading import build_policy
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 REPO = Path(__file__).resolve().parents[1]

@@ -13,17 +13,16 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from diffpour.common.checkpoint import CheckpointError, load_checkpoint
+from diffpour.common.config import apply_obs_variant
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset, frames_to_tensor
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+from diffpour.policy.loading import config_from_checkpoint, load_policy
 from diffpour.real_world.policy_client import PolicyClient, PolicyServerError
 from diffpour.real_world.policy_server import PolicyServer
 from diffpour.real_world.serve_policy import make_server, read_secret
-from diffpour.workspace.base_workspace import config_from_checkpoint
-from diffpour.workspace.config_util import apply_obs_variant
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     TrainDiffusionUnetHybridWorkspace,
-    load_policy,
 )
 
 REPO = Path(__file__).resolve().parents[1]

@@ -15,9 +15,10 @@ from diffpour.common.checkpoint import (
     remove_stale_tmp_files,
     save_checkpoint,
 )
+from diffpour.common.config import select_shape_meta
 from diffpour.common.json_logger import JsonLogger
 from diffpour.workspace.base_workspace import capture_rng_state, restore_rng_state
-from diffpour.workspace.config_util import checkpoint_run_dir, resolve_device, select_shape_meta
+from diffpour.workspace.config_util import checkpoint_run_dir, resolve_device
 
 TASK_SHAPE_META = {
     "obs": {

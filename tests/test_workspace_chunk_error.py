@@ -10,13 +10,13 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
+from diffpour.common.config import instantiate
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.env_runner.offline_eval import (
     OfflineActionErrorRunner,
     executed_chunk_errors,
     hold_still_summary,
 )
-from diffpour.workspace.config_util import instantiate
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     LOG_FILE,
     TrainDiffusionUnetHybridWorkspace,

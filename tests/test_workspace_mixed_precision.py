@@ -10,11 +10,11 @@ from hydra.core.global_hydra import GlobalHydra
 from torch.utils.data import DataLoader
 
 from diffpour.common.checkpoint import load_checkpoint
+from diffpour.common.config import instantiate
 from diffpour.common.precision import autocast, check_mixed_precision
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.model.vision.multi_image_obs_encoder import MultiImageObsEncoder
 from diffpour.model.vision.resnet import get_resnet
-from diffpour.workspace.config_util import instantiate
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     TrainDiffusionUnetHybridWorkspace,
 )

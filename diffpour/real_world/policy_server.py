@@ -383,9 +383,8 @@ def load_policy_from_checkpoint(
     from omegaconf import OmegaConf
 
     from diffpour.common.checkpoint import load_checkpoint
-    from diffpour.workspace.base_workspace import config_from_checkpoint
+    from diffpour.policy.loading import config_from_checkpoint, load_policy
     from diffpour.workspace.config_util import resolve_device
-    from diffpour.workspace.train_diffusion_unet_hybrid_workspace import load_policy
 
     source = f"checkpoint {checkpoint_path}"
     checkpoint = load_checkpoint(checkpoint_path)

@@ -14,6 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from diffpour.common.atomic_write import atomic_write_text
 from diffpour.common.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from diffpour.policy.loading import config_from_checkpoint
 from diffpour.workspace import config_util  # noqa: F401  (registers the config resolvers)
 
 CONFIG_FILE = "config.yaml"
@@ -140,10 +141,3 @@ class BaseWorkspace:
         workspace = workspace_cls(cfg, output_dir=output_dir)
         workspace.load_state_dict(checkpoint.state)
         return workspace
-
-
-def config_from_checkpoint(checkpoint: Checkpoint, resolved: bool = False) -> DictConfig:
-    """The run config stored in a checkpoint, with its interpolations unless ``resolved``."""
-    if resolved or checkpoint.config_source_yaml is None:
-        return OmegaConf.create(checkpoint.config_yaml)
-    return OmegaConf.create(checkpoint.config_source_yaml)

@@ -1,46 +1,19 @@
-"""Config helpers shared by train.py, eval.py and the workspaces."""
+"""Config helpers of the entry points (train.py, eval.py, serving): the resolvers their
+configs use, and the device choice.
+
+The obs variant and instantiation helpers that building a policy needs are in
+:mod:`diffpour.common.config`.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import hydra
 import torch
-from hydra.errors import InstantiationException
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import OmegaConf
 
 from diffpour.common import distributed
-from diffpour.common.config import to_plain
-
-
-def select_shape_meta(task_shape_meta: Mapping, obs_keys: Sequence[str]) -> dict:
-    """The task's shape_meta restricted to the observation keys of an obs variant.
-
-    This is the only place where a variant meets a task: :func:`apply_obs_variant` stores
-    the result as the config's top-level ``shape_meta``, which the dataset, the policy and
-    the env runner receive (``${shape_meta}`` in the configs).
-    """
-    task_shape_meta = to_plain(task_shape_meta)
-    obs_keys = list(to_plain(obs_keys))
-    available = list(task_shape_meta.get("obs", {}))
-    unknown = [key for key in obs_keys if key not in available]
-    if unknown:
-        raise ValueError(
-            f"obs.keys asks for {unknown}, which the task's shape_meta does not provide; "
-            f"available observation keys: {available}"
-        )
-    if len(set(obs_keys)) != len(obs_keys):
-        raise ValueError(f"obs.keys lists a key twice: {obs_keys}")
-    if not obs_keys:
-        raise ValueError("obs.keys is empty; pick at least one of: " + ", ".join(available))
-    if "action" not in task_shape_meta:
-        raise ValueError("the task's shape_meta has no 'action' entry")
-    return {
-        "obs": {key: task_shape_meta["obs"][key] for key in available if key in obs_keys},
-        "action": task_shape_meta["action"],
-    }
 
 
 def checkpoint_run_dir(checkpoint: Any) -> str:
@@ -72,35 +45,6 @@ def register_resolvers() -> None:
         "launch_time", lambda pattern: distributed.launch_time().strftime(pattern),
         use_cache=True, replace=True,
     )
-
-
-def apply_obs_variant(cfg: DictConfig) -> DictConfig:
-    """Set ``cfg.shape_meta`` to the task's shape_meta restricted to ``cfg.obs.keys``.
-
-    Fails, naming task and variant, when the variant asks for a key the task lacks.
-    Idempotent; call it again after changing ``task`` or ``obs``.
-    """
-    try:
-        shape_meta = select_shape_meta(cfg.task.shape_meta, cfg.obs["keys"])
-    except ValueError as exc:
-        raise ValueError(
-            f"obs variant '{cfg.obs.get('name', '?')}' does not fit task "
-            f"'{cfg.task.get('name', '?')}': {exc}"
-        ) from None
-    with open_dict(cfg):
-        cfg.shape_meta = shape_meta
-    return cfg
-
-
-def instantiate(node: DictConfig, **kwargs: Any) -> Any:
-    """``hydra.utils.instantiate`` that raises the component's own error (e.g. the dataset's
-    message about a store that does not fit shape_meta) instead of Hydra's wrapper."""
-    try:
-        return hydra.utils.instantiate(node, **kwargs)
-    except InstantiationException as exc:
-        if exc.__cause__ is None:
-            raise
-        raise exc.__cause__ from None
 
 
 def resolve_device(name: str) -> torch.device:

@@ -21,9 +21,9 @@ from diffpour.analysis.ablation_report import (
 )
 from diffpour.common.atomic_write import atomic_write_json
 from diffpour.common.checkpoint import load_checkpoint
-from diffpour.workspace.base_workspace import config_from_checkpoint
-from diffpour.workspace.config_util import apply_obs_variant, instantiate, resolve_device
-from diffpour.workspace.train_diffusion_unet_hybrid_workspace import load_policy
+from diffpour.common.config import apply_obs_variant, instantiate
+from diffpour.policy.loading import config_from_checkpoint, load_policy
+from diffpour.workspace.config_util import resolve_device
 
 EVAL_LOG = "eval_log.json"
 EVAL_CONFIG = "eval_config.yaml"

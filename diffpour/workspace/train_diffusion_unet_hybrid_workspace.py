@@ -27,13 +27,13 @@ from torch.utils.data import DataLoader, Sampler
 
 from diffpour.common import distributed
 from diffpour.common.checkpoint import (
-    Checkpoint,
     CheckpointError,
     TopKCheckpointManager,
     link_or_copy,
     load_checkpoint,
     remove_stale_tmp_files,
 )
+from diffpour.common.config import instantiate
 from diffpour.common.json_logger import JsonLogger
 from diffpour.common.precision import autocast, check_mixed_precision
 from diffpour.common.pytorch_util import dict_apply, to_device
@@ -43,6 +43,7 @@ from diffpour.env_runner.offline_eval import (
     hold_still_summary,
 )
 from diffpour.model.common.normalizer import LinearNormalizer
+from diffpour.policy.loading import build_policy
 from diffpour.workspace import data_parallel
 from diffpour.workspace.base_workspace import (
     BaseWorkspace,
@@ -50,7 +51,7 @@ from diffpour.workspace.base_workspace import (
     restore_rng_state,
     seed_everything,
 )
-from diffpour.workspace.config_util import apply_obs_variant, instantiate, resolve_device
+from diffpour.workspace.config_util import resolve_device
 
 LOG_FILE = "logs.json.txt"
 WANDB_ID_FILE = "wandb_run_id.txt"
@@ -66,11 +67,6 @@ def _seed_worker(worker_id: int) -> None:
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)
-
-
-def build_policy(cfg: DictConfig) -> torch.nn.Module:
-    apply_obs_variant(cfg)
-    return instantiate(cfg.policy)
 
 
 class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
@@ -512,44 +508,3 @@ def _optimizer_to(optimizer: torch.optim.Optimizer, device: torch.device) -> Non
         for key, value in state.items():
             if torch.is_tensor(value) and key != "step":
                 state[key] = value.to(device)
-
-
-def load_policy(
-    checkpoint: Checkpoint, cfg: DictConfig, use_ema: bool = True, source: str = "checkpoint"
-) -> torch.nn.Module:
-    """The policy that ``cfg`` describes, with a checkpoint's EMA (or raw) weights.
-
-    ``cfg`` must build the network the checkpoint was trained with, or the error names the
-    parameters that do not fit.
-    """
-    key = "ema_model" if use_ema else "model"
-    if key not in checkpoint.state:
-        raise CheckpointError(
-            f"{source}: no {key!r} weights (trained with training.use_ema=false?); "
-            "evaluate with use_ema=false"
-        )
-    policy = build_policy(cfg)
-    problems = state_dict_mismatch(policy.state_dict(), checkpoint.state[key])
-    if problems:
-        raise CheckpointError(f"{source} does not fit the requested config: {problems}")
-    policy.load_state_dict(checkpoint.state[key])
-    policy.eval()
-    return policy
-
-
-def state_dict_mismatch(expected: dict, found: dict, show: int = 3) -> str:
-    """A short account of how ``found`` differs from ``expected`` ('' when it fits)."""
-    missing = [k for k in expected if k not in found]
-    # A fresh policy's normalizer has no fields yet; loading creates them.
-    unexpected = [k for k in found if k not in expected and not k.startswith("normalizer.")]
-    resized = [
-        f"{k} (checkpoint {list(found[k].shape)}, config {list(expected[k].shape)})"
-        for k in expected
-        if k in found and tuple(found[k].shape) != tuple(expected[k].shape)
-    ]
-    parts = []
-    for label, items in (("missing", missing), ("unexpected", unexpected), ("resized", resized)):
-        if items:
-            more = f" and {len(items) - show} more" if len(items) > show else ""
-            parts.append(f"{len(items)} {label}: " + ", ".join(items[:show]) + more)
-    return "; ".join(parts)

@@ -1,0 +1,68 @@
+"""A policy from its config or from a checkpoint, for training, evaluation and serving alike.
+
+Evaluating or serving a checkpoint imports this module, not the training workspace: the
+policy is rebuilt from the run config stored in the checkpoint and given its weights.
+"""
+
+from __future__ import annotations
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from diffpour.common.checkpoint import Checkpoint, CheckpointError
+from diffpour.common.config import apply_obs_variant, instantiate
+
+
+def config_from_checkpoint(checkpoint: Checkpoint, resolved: bool = False) -> DictConfig:
+    """The run config stored in a checkpoint, with its interpolations unless ``resolved``."""
+    if resolved or checkpoint.config_source_yaml is None:
+        return OmegaConf.create(checkpoint.config_yaml)
+    return OmegaConf.create(checkpoint.config_source_yaml)
+
+
+def build_policy(cfg: DictConfig) -> torch.nn.Module:
+    """The untrained policy ``cfg.policy`` describes, for the obs variant ``cfg.obs``
+    (sets ``cfg.shape_meta``)."""
+    apply_obs_variant(cfg)
+    return instantiate(cfg.policy)
+
+
+def load_policy(
+    checkpoint: Checkpoint, cfg: DictConfig, use_ema: bool = True, source: str = "checkpoint"
+) -> torch.nn.Module:
+    """The policy that ``cfg`` describes, with a checkpoint's EMA (or raw) weights.
+
+    ``cfg`` must build the network the checkpoint was trained with, or the error names the
+    parameters that do not fit.
+    """
+    key = "ema_model" if use_ema else "model"
+    if key not in checkpoint.state:
+        raise CheckpointError(
+            f"{source}: no {key!r} weights (trained with training.use_ema=false?); "
+            "evaluate with use_ema=false"
+        )
+    policy = build_policy(cfg)
+    problems = state_dict_mismatch(policy.state_dict(), checkpoint.state[key])
+    if problems:
+        raise CheckpointError(f"{source} does not fit the requested config: {problems}")
+    policy.load_state_dict(checkpoint.state[key])
+    policy.eval()
+    return policy
+
+
+def state_dict_mismatch(expected: dict, found: dict, show: int = 3) -> str:
+    """A short account of how ``found`` differs from ``expected`` ('' when it fits)."""
+    missing = [k for k in expected if k not in found]
+    # A fresh policy's normalizer has no fields yet; loading creates them.
+    unexpected = [k for k in found if k not in expected and not k.startswith("normalizer.")]
+    resized = [
+        f"{k} (checkpoint {list(found[k].shape)}, config {list(expected[k].shape)})"
+        for k in expected
+        if k in found and tuple(found[k].shape) != tuple(expected[k].shape)
+    ]
+    parts = []
+    for label, items in (("missing", missing), ("unexpected", unexpected), ("resized", resized)):
+        if items:
+            more = f" and {len(items) - show} more" if len(items) > show else ""
+            parts.append(f"{len(items)} {label}: " + ", ".join(items[:show]) + more)
+    return "; ".join(parts)

@@ -1,5 +1,5 @@
 # Key-event segmentation of demonstrations from joint torque:
-#   python -m diffpour.force.segment dataset=data/sim_pouring.zarr
+#   python -m diffpour.force.segment_dataset dataset=data/sim_pouring.zarr
 # writes <output_dir>/events/episode_XXXX.json, plots/episode_XXXX.png and events.json.
 dataset: ???
 output_dir: null  # null: the Hydra run directory

@@ -20,11 +20,12 @@ from diffpour.force.ground_truth import (
     container_mass,
     grain_mass,
     grasp_index,
+    resolve_phase_ids,
     simulated_fill,
     true_held_mass,
 )
 from diffpour.force.payload import estimate_held_mass
-from diffpour.force.segmentation import SegmentationConfig, resolve_phase_ids
+from diffpour.force.segmentation import SegmentationConfig
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "torque_segmentation.ipynb"

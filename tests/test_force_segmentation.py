@@ -10,17 +10,15 @@ import pytest
 from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
-from diffpour.force.segment import run_segmentation
+from diffpour.force.ground_truth import event_time_errors, ground_truth_events, resolve_phase_ids
+from diffpour.force.segment_dataset import run_segmentation
 from diffpour.force.segmentation import (
     EVENT_NAMES,
     SegmentationConfig,
     config_dict,
     detect_key_events,
     detect_key_events_multi_joint,
-    event_time_errors,
-    ground_truth_events,
     phase_labels_from_events,
-    resolve_phase_ids,
     segment_episode,
 )
 
@@ -194,7 +192,7 @@ def test_cli_entry_point_runs_through_hydra(tmp_path):
     write_dataset(dataset, n_episodes=1)
     out = tmp_path / "hydra_out"
     result = subprocess.run(
-        [sys.executable, "-m", "diffpour.force.segment", f"dataset={dataset}",
+        [sys.executable, "-m", "diffpour.force.segment_dataset", f"dataset={dataset}",
          f"output_dir={out}", "method=multi_joint", "episodes=[0]", "segmentation.timing=peak",
          "ground_truth.idle_phases=[idle]", "ground_truth.pour_phases=[pour]"],
         cwd=tmp_path, capture_output=True, text=True, timeout=120,
@@ -205,6 +203,7 @@ def test_cli_entry_point_runs_through_hydra(tmp_path):
     assert (out / "plots" / "episode_0000.png").exists()
     assert "pour_start: median error" in result.stdout
     bad = subprocess.run(
-        [sys.executable, "-m", "diffpour.force.segment", f"dataset={tmp_path / 'missing.zarr'}",
-         f"output_dir={out}"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        [sys.executable, "-m", "diffpour.force.segment_dataset",
+         f"dataset={tmp_path / 'missing.zarr'}", f"output_dir={out}"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "missing.zarr does not exist" in bad.stderr

@@ -1,13 +1,15 @@
 """Force analysis of pouring demonstrations (thesis sections 4.3, 5.1, 5.2).
 
-- ``segmentation``: motion onset, pour start and pour end from joint torques; ``segment`` is
-  its command line (``python -m diffpour.force.segment dataset=...``).
+- ``segmentation``: motion onset, pour start and pour end from joint torques;
+  ``segment_dataset`` is its command line over a whole dataset
+  (``python -m diffpour.force.segment_dataset dataset=...``).
 - ``wrench``: mass change from the estimated end-effector wrench (Table 5.1) and the pouring
   ratio rho (equation 4.1).
 - ``gravity``: gravity torque / inverse dynamics of the iiwa 7 (MuJoCo) and the residual torque
   ``residual_torque(robot_state, joint_torque)``.
 - ``payload``: held mass from the residual torque through the arm Jacobian.
 - ``tool``: the tool on each flange (the simulator's gripper, none, or a lab's) for the model.
-- ``ground_truth``, ``evaluation``: scores against a simulated dataset's ground truth;
+- ``ground_truth``: what a simulated dataset records as truth (key events from its phase
+  labels, the held mass); ``evaluation``: the scores against it;
   ``plots``: the figures; ``demo_data``: the notebook's dataset.
 """

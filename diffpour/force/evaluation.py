@@ -12,15 +12,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffpour.force.ground_truth import container_mass, grasp_index, true_held_mass
-from diffpour.force.payload import estimate_held_mass
-from diffpour.force.segmentation import (
-    SegmentationConfig,
+from diffpour.force.ground_truth import (
+    container_mass,
     event_time_errors,
+    grasp_index,
     ground_truth_events,
     resolve_phase_ids,
-    segment_episode,
+    true_held_mass,
 )
+from diffpour.force.payload import estimate_held_mass
+from diffpour.force.segmentation import SegmentationConfig, segment_episode
 from diffpour.force.wrench import mass_from_wrench, mass_increment_indices, mass_table_from_wrench
 
 

@@ -1,18 +1,20 @@
-"""Ground truth of a simulated demonstration for the force analysis: the held mass and the
-grasp step of the pouring arm.
+"""Ground truth of a simulated demonstration for the force analysis: the key events from the
+phase labels, the held mass and the grasp step of the pouring arm.
 
-The simulator records grain counts per step (``data/grains_source`` ...) and the fill per
-episode; the mass in the source container is the source count times the grain mass.
+The simulator records its expert's phase per step (``data/phase``, named by
+``attrs["phase_names"]``), grain counts per step (``data/grains_source`` ...) and the fill
+per episode; the mass in the source container is the source count times the grain mass.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from functools import lru_cache
 
 import numpy as np
 
 from diffpour.force.arms import gripper_column
+from diffpour.force.segmentation import EVENT_NAMES, KeyEvents
 
 # Empty source container of the simulated workcell [kg] (diffpour.sim.scene.SceneConfig).
 DEFAULT_CONTAINER_MASS = 0.12
@@ -41,8 +43,6 @@ def loaded_reference_index(episode: Mapping[str, np.ndarray], arm: str = "left",
     when the episode has phases, else ``delay_s`` after the gripper closed."""
     grasp = grasp_index(episode, arm)
     if "phase" in episode:
-        from diffpour.force.segmentation import simulator_phase_names
-
         approach = simulator_phase_names().index("APPROACH")
         hits = np.flatnonzero(np.asarray(episode["phase"]) == approach)
         if len(hits):
@@ -124,3 +124,62 @@ def true_held_mass(episode: Mapping[str, np.ndarray], attrs: Mapping, episode_in
         source_z = np.asarray(episode["object_state"], dtype=np.float64)[:, SOURCE_Z]
         held &= source_z > source_z[0] + lift_threshold
     return np.where(held, container_mass(attrs) + content, 0.0)
+
+
+def ground_truth_events(
+    phase: np.ndarray, timestamps: np.ndarray | None, idle_phases: Sequence[int],
+    pour_phases: Sequence[int], default_dt: float = 0.1,
+) -> KeyEvents:
+    """The three key events from per-step phase labels (e.g. the simulator's ``data/phase``).
+
+    motion onset: first step whose phase is not in ``idle_phases``; pour start: first step in
+    ``pour_phases``; pour end: first step after that which has left ``pour_phases``.
+    """
+    phase = np.asarray(phase).reshape(-1)
+    t = (np.arange(len(phase)) * default_dt if timestamps is None
+         else np.asarray(timestamps, dtype=np.float64))
+    indices = np.full(3, -1, dtype=np.int64)
+    moving = np.flatnonzero(~np.isin(phase, list(idle_phases)))
+    pouring = np.isin(phase, list(pour_phases))
+    if len(moving):
+        indices[0] = moving[0]
+    pour_steps = np.flatnonzero(pouring)
+    if len(pour_steps):
+        indices[1] = pour_steps[0]
+        after = np.flatnonzero(~pouring[pour_steps[0]:])
+        if len(after):
+            indices[2] = pour_steps[0] + after[0]
+    times = np.where(indices >= 0, t[np.clip(indices, 0, None)], np.nan)
+    return KeyEvents(EVENT_NAMES, indices, times, np.full(3, np.nan))
+
+
+def event_time_errors(detected: KeyEvents, truth: KeyEvents) -> np.ndarray:
+    """|t_detected - t_true| per event [s]; NaN where either side is missing."""
+    return np.abs(np.asarray(detected.times) - np.asarray(truth.times))
+
+
+def resolve_phase_ids(phases: Sequence, phase_names: Sequence[str] | None) -> list[int]:
+    """Phase ids from names or ids. Names are looked up in ``phase_names`` (e.g. a dataset's
+    ``attrs["phase_names"]``), else among the simulator expert's phases (``Phase`` enum)."""
+    if phase_names is None and any(isinstance(p, str) for p in phases):
+        phase_names = simulator_phase_names()
+    ids = []
+    for phase in phases:
+        if isinstance(phase, str):
+            if not phase_names or phase not in phase_names:
+                raise ValueError(f"phase {phase!r} is not among the dataset's phase names "
+                                 f"{list(phase_names or [])}")
+            ids.append(list(phase_names).index(phase))
+        else:
+            ids.append(int(phase))
+    return ids
+
+
+def simulator_phase_names() -> list[str]:
+    """Names of the scripted expert's phases, indexed by their id in ``data/phase``."""
+    from diffpour.sim.expert import Phase
+
+    names = [""] * (max(int(p) for p in Phase) + 1)
+    for phase in Phase:
+        names[int(phase)] = phase.name
+    return names

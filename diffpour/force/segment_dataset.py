@@ -1,6 +1,6 @@
 """Command line: key events of every demonstration of a dataset.
 
-    python -m diffpour.force.segment dataset=data/sim_pouring.zarr [method=multi_joint]
+    python -m diffpour.force.segment_dataset dataset=data/sim_pouring.zarr [method=multi_joint]
 
 Writes, under the output directory, ``events/episode_XXXX.json`` (events, phases and, where
 the dataset has ``data/phase``, the ground truth and the event-time errors),
@@ -23,15 +23,13 @@ from tqdm import tqdm  # noqa: E402
 
 from diffpour.common.atomic_write import atomic_write_json  # noqa: E402
 from diffpour.common.replay_buffer import ReplayBuffer  # noqa: E402
-from diffpour.force.plots import plot_key_events  # noqa: E402
-from diffpour.force.segmentation import (  # noqa: E402
-    SegmentationConfig,
-    config_dict,
+from diffpour.force.ground_truth import (  # noqa: E402
     event_time_errors,
     ground_truth_events,
     resolve_phase_ids,
-    segment_episode,
 )
+from diffpour.force.plots import plot_key_events  # noqa: E402
+from diffpour.force.segmentation import SegmentationConfig, config_dict, segment_episode  # noqa: E402
 
 
 def error_summary(errors: np.ndarray, names) -> dict:

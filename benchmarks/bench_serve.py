@@ -17,12 +17,23 @@ length prefixes, bad JSON, truncated frames, port scans, wrong secrets) for as l
 clients run; it reports the good clients' round trips both times and the bad connections the
 server handled per second. The load runs on a server with a shared secret.
 
+``--clients N [N ...]`` runs only a paced load instead: N clients side by side, each sending
+one observation at every tick of ``--hz`` (10) for ``--duration`` seconds (ticks staggered
+across the clients; a client still waiting for its reply skips the ticks that pass), against
+one server. Per N it reports the replies' latency p50 / p95 / p99, the replies later than the
+action window (``--window``, default n_action_steps / control_hz = 0.6 s), the requests
+dropped (no reply within ``--timeout``, or an error) and the ticks skipped. ``--sweep`` raises
+N (1, 2, 4 ... then bisected, up to ``--max-clients``) to the fewest clients whose p99 exceeds
+the window. The clients are threads of this process, beside the server.
+
 The policy comes from the training config (``conf/``, variant multi_view_torque) with a
 small UNet and the image encoder resizing frames to ``--resize`` (so CPU runs stay short);
 ``--thesis`` uses the thesis network instead (UNet 256-512-1024, full-size ResNet input).
 
     python benchmarks/bench_serve.py [--iters 30] [--num-inference-steps 16] [--device auto]
                                      [--auth] [--load [--good 2] [--bad-threads 8]]
+    python benchmarks/bench_serve.py --clients 1 2 4 [--duration 10] [--hz 10]
+    python benchmarks/bench_serve.py --sweep [--max-clients 64]
 """
 
 from __future__ import annotations
@@ -34,6 +45,7 @@ import platform
 import sys
 import threading
 import time
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -48,7 +60,11 @@ from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinear
 from diffpour.policy.loading import build_policy
 from diffpour.real_world import frame_auth, wire
 from diffpour.real_world.fault_clients import BAD_KINDS, bad_client
-from diffpour.real_world.policy_client import PolicyClient
+from diffpour.real_world.policy_client import (
+    PolicyClient,
+    PolicyConnectionError,
+    PolicyServerError,
+)
 from diffpour.real_world.policy_server import PolicyServer
 from diffpour.workspace.config_util import resolve_device
 
@@ -97,12 +113,11 @@ def observation(rng: np.random.Generator) -> dict[str, np.ndarray]:
     return obs
 
 
-def stats(values: list[float]) -> tuple[float, float]:
-    return float(np.median(values)), float(np.percentile(values, 90))
-
-
-def summary(values: list[float]) -> dict[str, float]:
-    return dict(zip(("median", "p90"), stats(values), strict=True))
+def summary(values: list[float], percents=(50, 90)) -> dict[str, float]:
+    """Percentiles of ``values`` by name: median, p90, p95, p99 ... (NaN when empty)."""
+    if not len(values):
+        return {("median" if q == 50 else f"p{q}"): float("nan") for q in percents}
+    return {("median" if q == 50 else f"p{q}"): float(np.percentile(values, q)) for q in percents}
 
 
 def round_trips(address, frames, iters: int, warmup: int, secret=None, desc=None, seed=0):
@@ -164,6 +179,102 @@ def good_clients(address, frames, args, bad_threads: int) -> dict:
             "bad_connections_per_s": len(handled) / seconds}
 
 
+def paced_client(address, frames, index: int, n_clients: int, args, ready) -> dict:
+    """One robot: an act() call at every tick of ``args.hz`` for ``args.duration`` s (ticks
+    staggered across the clients), never two at once; what happened to each request.
+    ``ready``: a barrier of all clients that returns the common start time."""
+    period = 1.0 / args.hz
+    out = {"latency_s": [], "late": 0, "dropped": 0, "skipped_ticks": 0, "errors": Counter()}
+    client = PolicyClient(*address, timeout=args.timeout, secret=None)
+    client.hello()
+    client.act(frames[index % len(frames)])  # warm: connection and session ready
+    began = ready()
+    start = began + index * period / n_clients
+    tick = 0
+    while True:
+        due = start + tick * period
+        if due - began >= args.duration:
+            break
+        time.sleep(max(0.0, due - time.perf_counter()))
+        sent = time.perf_counter()
+        obs = dict(frames[(index + tick) % len(frames)], timestamp=np.float64(due))
+        try:
+            client.act(obs)
+            latency = time.perf_counter() - sent
+            out["latency_s"].append(latency)
+            out["late"] += latency > args.window
+        except (PolicyConnectionError, PolicyServerError) as exc:
+            out["dropped"] += 1
+            out["errors"][getattr(exc, "code", type(exc).__name__)] += 1
+        # The next tick that has not passed yet: ticks missed while waiting are skipped.
+        next_tick = max(tick + 1, int(np.ceil((time.perf_counter() - start) / period)))
+        out["skipped_ticks"] += next_tick - tick - 1
+        tick = next_tick
+    client.close()
+    return out
+
+
+def paced_load(address, frames, n_clients: int, args) -> dict:
+    """``n_clients`` robots at ``args.hz`` side by side for ``args.duration`` seconds."""
+    began = []
+    barrier = threading.Barrier(n_clients, action=lambda: began.append(time.perf_counter()))
+
+    def ready() -> float:  # once every client has connected and warmed up
+        barrier.wait(timeout=600)
+        return began[0]
+
+    with ThreadPoolExecutor(n_clients) as pool:
+        runs = [pool.submit(paced_client, address, frames, i, n_clients, args, ready)
+                for i in range(n_clients)]
+        results = [run.result() for run in runs]
+    latency = [v for r in results for v in r["latency_s"]]
+    errors = sum((r["errors"] for r in results), Counter())
+    return {
+        "clients": n_clients,
+        "replies": len(latency),
+        "latency_s": summary(latency, (50, 95, 99)),
+        "late": sum(r["late"] for r in results),
+        "dropped": sum(r["dropped"] for r in results),
+        "skipped_ticks": sum(r["skipped_ticks"] for r in results),
+        "errors": dict(errors),
+    }
+
+
+def client_counts(args, run) -> tuple[list[dict], int | None]:
+    """The paced load at each of ``args.clients``, or (``--sweep``) at 1, 2, 4 ... clients
+    until p99 exceeds the window, then bisected: (the runs, the fewest clients whose p99
+    exceeded the window, None if none did)."""
+    runs = {}
+
+    def over(n: int) -> bool:
+        if n not in runs:
+            runs[n] = run(n)
+            print_load_row(runs[n], args.window)
+        return not runs[n]["latency_s"]["p99"] <= args.window  # NaN (no reply) is over
+
+    if not args.sweep:
+        counts = [n for n in args.clients if over(n)]
+        return [runs[n] for n in args.clients], min(counts, default=None)
+    n, fine = 1, 0
+    while not over(n):
+        fine = n
+        if n >= args.max_clients:
+            return [runs[k] for k in sorted(runs)], None
+        n = min(2 * n, args.max_clients)
+    while n - fine > 1:  # p99 <= window at fine clients, above at n: bisect
+        mid = (fine + n) // 2
+        fine, n = (fine, mid) if over(mid) else (mid, n)
+    return [runs[k] for k in sorted(runs)], n
+
+
+def print_load_row(row: dict, window: float) -> None:
+    ms = {k: v * 1e3 for k, v in row["latency_s"].items()}
+    flag = "  p99 > window" if not row["latency_s"]["p99"] <= window else ""
+    print(f"{row['clients']:>7} {row['replies']:>8} {ms['median']:>8.0f} {ms['p95']:>8.0f} "
+          f"{ms['p99']:>8.0f} {row['late']:>6} {row['dropped']:>8} {row['skipped_ticks']:>8}"
+          f"{flag}", flush=True)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--iters", type=int, default=30)
@@ -178,7 +289,20 @@ def main(argv=None) -> dict:
     parser.add_argument("--load", action="store_true", help="good clients beside bad ones")
     parser.add_argument("--good", type=int, default=2, help="good clients in --load")
     parser.add_argument("--bad-threads", type=int, default=8, help="bad-client threads (--load)")
+    parser.add_argument("--clients", type=int, nargs="+", default=None, metavar="N",
+                        help="only the paced load: N clients at --hz for --duration s, per N")
+    parser.add_argument("--sweep", action="store_true",
+                        help="only the paced load, raising N until p99 exceeds --window")
+    parser.add_argument("--max-clients", type=int, default=64, help="where --sweep stops")
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds per N")
+    parser.add_argument("--hz", type=float, default=10.0, help="requests per client per s")
+    parser.add_argument("--window", type=float, default=None,
+                        help="action window, s (default n_action_steps / control_hz: 0.6)")
+    parser.add_argument("--timeout", type=float, default=5.0,
+                        help="client timeout, s: a reply later than this is dropped")
     args = parser.parse_args(argv)
+    if args.clients is not None and (args.sweep or min(args.clients) < 1):
+        parser.error("--clients takes counts >= 1, and not with --sweep")
     if args.threads:
         torch.set_num_threads(args.threads)
 
@@ -188,6 +312,8 @@ def main(argv=None) -> dict:
     frames = [observation(rng) for _ in range(8)]
     frame_bytes = sum(len(b) for b in wire.encode_message("act", arrays=frames[0]))
 
+    if args.clients is not None or args.sweep:
+        return paced(policy, shape_meta, frames, frame_bytes, args)
     with PolicyServer(policy, shape_meta, port=0) as server:
         parts, info = round_trips(server.address, frames, args.iters, args.warmup,
                                   desc="act() round trips")
@@ -252,6 +378,41 @@ def main(argv=None) -> dict:
                   f"{run['round_trip_ms']['p90']:.2f}); bad connections handled: "
                   f"{run['bad_connections']} ({run['bad_connections_per_s']:.0f}/s)")
         print(f"server still up: {load['server_up']}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2))
+    return result
+
+
+def paced(policy, shape_meta, frames, frame_bytes: int, args) -> dict:
+    """The paced load (--clients / --sweep) on one server of ``policy``."""
+    most = args.max_clients if args.sweep else max(args.clients)
+    with PolicyServer(policy, shape_meta, port=0, max_connections=most + 4,
+                      max_sessions=most + 4) as server:
+        info = server.describe()
+        if args.window is None:
+            args.window = info["n_action_steps"] / info["control_hz"]
+        device = info["device"]
+        if device.startswith("cuda"):
+            device += f" ({torch.cuda.get_device_name()})"
+        print(f"paced load: each client sends one observation (3 x {H}x{W} RGB, "
+              f"{frame_bytes / 1e6:.2f} MB) every {1 / args.hz:.2f} s for {args.duration:g} s; "
+              f"window {args.window:g} s, timeout {args.timeout:g} s; policy "
+              f"{'thesis' if args.thesis else 'small'}, {args.num_inference_steps} denoising "
+              f"steps, device {device}, {torch.get_num_threads()} torch threads")
+        print(f"{'clients':>7} {'replies':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} "
+              f"{'late':>6} {'dropped':>8} {'skipped':>8}")
+        runs, first_over = client_counts(
+            args, lambda n: paced_load(server.address, frames, n, args))
+    if first_over is None:
+        print(f"p99 stayed within the {args.window:g} s window up to "
+              f"{max(r['clients'] for r in runs)} clients")
+    else:
+        print(f"p99 exceeds the {args.window:g} s window from {first_over} client(s) on")
+    result = {"device": device, "cpu": platform.processor() or platform.machine(),
+              "torch_threads": torch.get_num_threads(), "hz": args.hz,
+              "duration_s": args.duration, "window_s": args.window, "timeout_s": args.timeout,
+              "num_inference_steps": args.num_inference_steps, "request_frame_bytes": frame_bytes,
+              "runs": runs, "first_clients_over_window": first_over}
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2))
     return result

@@ -13,7 +13,6 @@ from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.force.arms import gripper_column
-from diffpour.force.demo_data import ensure_demo_dataset
 from diffpour.force.evaluation import payload_errors, segmentation_errors
 from diffpour.force.gravity import residual_torque
 from diffpour.force.ground_truth import (
@@ -26,6 +25,7 @@ from diffpour.force.ground_truth import (
 )
 from diffpour.force.payload import estimate_held_mass
 from diffpour.force.segmentation import SegmentationConfig
+from diffpour.sim.demo_data import ensure_demo_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "torque_segmentation.ipynb"

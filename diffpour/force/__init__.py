@@ -10,6 +10,6 @@
 - ``payload``: held mass from the residual torque through the arm Jacobian.
 - ``tool``: the tool on each flange (the simulator's gripper, none, or a lab's) for the model.
 - ``ground_truth``: what a simulated dataset records as truth (key events from its phase
-  labels, the held mass); ``evaluation``: the scores against it;
-  ``plots``: the figures; ``demo_data``: the notebook's dataset.
+  labels, the held mass); ``evaluation``: the scores against it; ``plots``: the figures.
+  (The notebook's dataset is made by :mod:`diffpour.sim.demo_data`.)
 """

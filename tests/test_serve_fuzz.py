@@ -95,9 +95,9 @@ def test_fuzzed_frames_are_refused_and_the_good_client_is_served_the_same(
     with PolicyServer(policy, shape_meta, port=0, seed=7, max_connections=32) as server:
         address = server.address
         before = episode(address, rb, 0)
-        # The same at a fifth of the scale first: what the allocator and the session store
+        # The same at a tenth of the scale first: what the allocator and the session store
         # (max_sessions) take once is not counted as growth.
-        fuzz_beside_a_good_client(address, obs, rb, FUZZ_FRAMES // 5, (100, 101))
+        fuzz_beside_a_good_client(address, obs, rb, FUZZ_FRAMES // 10, (100, 101))
         wait_until_idle(server)
         gc.collect()
         reset_peak()

@@ -306,6 +306,16 @@ class ReplayBuffer:
         return cls(root, path=str(p), read_only=(mode == "r"))
 
     @classmethod
+    def create_from_path(cls, path: str | os.PathLike, mode: str = "r") -> ReplayBuffer:
+        """diffusion_policy's name for opening a store on disk: :meth:`open` with ``mode``
+        ``"r"`` or ``"a"``; with ``"a"`` and nothing (or an empty directory) at ``path``, a
+        new store is made there (:meth:`create`), as diffusion_policy's does."""
+        p = Path(path)
+        if mode == "a" and (not p.exists() or (p.is_dir() and not any(p.iterdir()))):
+            return cls.create(p)
+        return cls.open(p, mode=mode)
+
+    @classmethod
     def copy_from_path(
         cls, path: str | os.PathLike, keys: Iterable[str] | None = None, progress: bool = True
     ) -> ReplayBuffer:
@@ -407,6 +417,10 @@ class ReplayBuffer:
             raise IndexError(f"episode {i} out of range for {n} episodes")
         start = int(self._episode_ends[i - 1]) if i > 0 else 0
         return slice(start, int(self._episode_ends[i]))
+
+    def get_episode_slice(self, i: int) -> slice:
+        """diffusion_policy's name for :meth:`episode_slice`."""
+        return self.episode_slice(i)
 
     def get_episode(self, i: int, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
         s = self.episode_slice(i)

@@ -88,6 +88,14 @@ class ConditionalResidualBlock1D(nn.Module):
         return out + self.residual_conv(x)
 
 
+def _refuse_local_cond(name: str, value) -> None:
+    if value is not None:
+        raise ValueError(
+            f"ConditionalUnet1D: {name} must be None, this network has no local (per-step) "
+            "conditioning; pass the observation features as global_cond"
+        )
+
+
 class ConditionalUnet1D(nn.Module):
     """Denoiser ``(sample (B, T, C), timestep, global_cond (B, G)) -> (B, T, C)``.
 
@@ -95,6 +103,10 @@ class ConditionalUnet1D(nn.Module):
     feature maps of equal length). With ``input_dim=16, global_cond_dim=666,
     down_dims=(256, 512, 1024), kernel_size=5, n_groups=8, diffusion_step_embed_dim=128,
     cond_predict_scale=True`` the network has 72,553,872 parameters, like the original.
+
+    There is no local (per-step) conditioning: ``local_cond_dim`` and ``local_cond`` exist so
+    that code written for diffusion_policy's ``ConditionalUnet1D`` runs unchanged when it
+    passes ``None``, and are refused otherwise.
     """
 
     def __init__(
@@ -106,8 +118,10 @@ class ConditionalUnet1D(nn.Module):
         kernel_size: int = 5,
         n_groups: int = 8,
         cond_predict_scale: bool = True,
+        local_cond_dim: int | None = None,
     ):
         super().__init__()
+        _refuse_local_cond("local_cond_dim", local_cond_dim)
         down_dims = [int(d) for d in down_dims]
         if not down_dims:
             raise ValueError("ConditionalUnet1D: down_dims must name at least one level")
@@ -235,12 +249,16 @@ class ConditionalUnet1D(nn.Module):
         timestep: torch.Tensor | int | float,
         global_cond: torch.Tensor | None = None,
         cond_cache: FiLMCache | None = None,
+        local_cond: None = None,
     ) -> torch.Tensor:
         """Predict for ``sample`` (B, T, input_dim) at diffusion ``timestep``.
 
         Pass either ``global_cond`` (B, global_cond_dim) or a ``cond_cache`` made by
         ``prepare_condition`` from it (faster when the same condition is denoised repeatedly).
+        ``local_cond`` mirrors diffusion_policy's argument and must be None (the third
+        positional argument here is ``global_cond``; diffusion_policy's is ``local_cond``).
         """
+        _refuse_local_cond("local_cond", local_cond)
         self._check_sample(sample)
         batch_size = sample.shape[0]
         step_feature = self.embed_timestep(timestep, batch_size, sample.device).to(sample.dtype)

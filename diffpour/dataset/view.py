@@ -78,11 +78,12 @@ def _phase_names(buffer: ReplayBuffer) -> list[str]:
     names = buffer.attrs.get("phase_names")
     if isinstance(names, list) and names:
         return [str(n) for n in names]
+    from diffpour.force.ground_truth import simulator_phase_names
+
     try:
-        from diffpour.sim.expert import Phase
+        return simulator_phase_names()
     except ImportError:  # no simulator installed: phases are shown by number
         return []
-    return [phase.name for phase in Phase]
 
 
 def _episode_time(buffer: ReplayBuffer, steps: slice, fps: float) -> np.ndarray:

@@ -22,10 +22,10 @@ from matplotlib import cbook
 from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
-from diffpour.real_world.bag_episode import read_episode
-from diffpour.real_world.conversion_spec import ConversionSpec
-from diffpour.real_world.convert_bags import convert_bags
-from diffpour.real_world.synthetic_bag import write_synthetic_bag
+from diffpour.real_world.bags.conversion_spec import ConversionSpec
+from diffpour.real_world.bags.convert import convert_bags
+from diffpour.real_world.bags.episode import read_episode
+from diffpour.real_world.bags.synthetic import write_synthetic_bag
 
 CONFIG = Path(__file__).resolve().parents[1] / "conf" / "convert_bags.yaml"
 

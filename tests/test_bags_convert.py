@@ -11,11 +11,11 @@ import pytest
 from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
-from diffpour.real_world.bag_episode import read_episode
-from diffpour.real_world.bag_reader import BagConfigError
-from diffpour.real_world.conversion_spec import ConversionSpec
-from diffpour.real_world.convert_bags import CONVERTED_KEY, PENDING_KEY, convert_bags
-from diffpour.real_world.synthetic_bag import (
+from diffpour.real_world.bags.conversion_spec import ConversionSpec
+from diffpour.real_world.bags.convert import CONVERTED_KEY, PENDING_KEY, convert_bags
+from diffpour.real_world.bags.episode import read_episode
+from diffpour.real_world.bags.reader import BagConfigError
+from diffpour.real_world.bags.synthetic import (
     camera_green,
     commanded_positions,
     frame_level,

@@ -10,9 +10,9 @@ import pytest
 from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
-from diffpour.real_world.bag_episode import read_episode
-from diffpour.real_world.conversion_spec import BagConfigError, ConversionSpec
-from diffpour.real_world.synthetic_bag import (
+from diffpour.real_world.bags.conversion_spec import BagConfigError, ConversionSpec
+from diffpour.real_world.bags.episode import read_episode
+from diffpour.real_world.bags.synthetic import (
     LBR_GRIPPER_JOINT,
     LBR_JOINT_NAMES,
     commanded_positions,

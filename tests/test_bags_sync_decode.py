@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from diffpour.real_world.image_decode import ImageDecodeError, decode_image
-from diffpour.real_world.sync import (
+from diffpour.real_world.bags.image_decode import ImageDecodeError, decode_image
+from diffpour.real_world.bags.sync import (
     SyncGapError,
     nearest_indices,
     previous_indices,

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from diffpour.real_world.ros_types import LBR_STATE, typestore
+from diffpour.real_world.bags.ros_types import LBR_STATE, typestore
 
 ARM_JOINTS = 7
 LEFT_JOINT_NAMES = tuple(f"left_A{i}" for i in range(1, ARM_JOINTS + 1))

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader
 
-from diffpour.real_world.conversion_spec import BagConfigError
-from diffpour.real_world.image_decode import IMAGE_MSGTYPES
-from diffpour.real_world.ros_types import LBR_STATE, LBR_STATE_JOINT_FIELDS, typestore
+from diffpour.real_world.bags.conversion_spec import BagConfigError
+from diffpour.real_world.bags.image_decode import IMAGE_MSGTYPES
+from diffpour.real_world.bags.ros_types import LBR_STATE, LBR_STATE_JOINT_FIELDS, typestore
 
 STORAGE_SUFFIXES = (".db3", ".mcap")
 _FINGERPRINT_SPAN = 1 << 20  # bytes hashed at the head and at the tail of each storage file

@@ -10,16 +10,16 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from diffpour.real_world.bag_reader import (
+from diffpour.real_world.bags.conversion_spec import ARM_JOINTS, ARMS, ConversionSpec, JointTopics
+from diffpour.real_world.bags.reader import (
     FLOAT64_MULTI_ARRAY,
     JOINT_STATE,
     BagConfigError,
     BagContentError,
     TopicSamples,
 )
-from diffpour.real_world.conversion_spec import ARM_JOINTS, ARMS, ConversionSpec, JointTopics
-from diffpour.real_world.ros_types import LBR_STATE
-from diffpour.real_world.sync import nearest_indices
+from diffpour.real_world.bags.ros_types import LBR_STATE
+from diffpour.real_world.bags.sync import nearest_indices
 
 # Signal -> {message type: the field that carries it}; the keys are the accepted types.
 MEASURED_POSITION = {JOINT_STATE: "position"}

@@ -5,7 +5,16 @@ from pathlib import Path
 
 import numpy as np
 
-from diffpour.real_world.bag_reader import (
+from diffpour.real_world.bags.conversion_spec import ConversionSpec, GripperSpec, JointTopics
+from diffpour.real_world.bags.image_decode import IMAGE_MSGTYPES, decode_image
+from diffpour.real_world.bags.joint_signals import (
+    COMMANDED_POSITION,
+    EXTERNAL_TORQUE,
+    MEASURED_POSITION,
+    MEASURED_TORQUE,
+    gather_joints,
+)
+from diffpour.real_world.bags.reader import (
     FLOAT64,
     JOINT_STATE,
     WRENCH_STAMPED,
@@ -14,16 +23,7 @@ from diffpour.real_world.bag_reader import (
     BagFile,
     TopicSamples,
 )
-from diffpour.real_world.conversion_spec import ConversionSpec, GripperSpec, JointTopics
-from diffpour.real_world.image_decode import IMAGE_MSGTYPES, decode_image
-from diffpour.real_world.joint_signals import (
-    COMMANDED_POSITION,
-    EXTERNAL_TORQUE,
-    MEASURED_POSITION,
-    MEASURED_TORQUE,
-    gather_joints,
-)
-from diffpour.real_world.sync import nearest_indices, previous_indices, target_clock
+from diffpour.real_world.bags.sync import nearest_indices, previous_indices, target_clock
 
 GRIPPER_TYPES = (FLOAT64, JOINT_STATE)
 COMMANDED_TYPES = tuple(COMMANDED_POSITION)

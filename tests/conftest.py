@@ -1,7 +1,9 @@
-"""Shared fixtures."""
+"""Shared fixtures. (Helpers that need no fixture are in helpers.py.)"""
 
 import pytest
 import torch
+
+from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 
 
 @pytest.fixture
@@ -29,3 +31,18 @@ def overfit():
         return losses
 
     return run
+
+
+@pytest.fixture(scope="session")
+def synthetic_store(tmp_path_factory):
+    """``synthetic_store(seed, **kwargs)``: a new synthetic kuka_pouring store, by default of
+    4 episodes of 24 steps at the simulator's camera size (48x64); its path."""
+
+    def write(seed: int, n_episodes: int = 4, episode_length: int = 24,
+              image_shape=(48, 64), **kwargs):
+        path = tmp_path_factory.mktemp("data") / "pouring.zarr"
+        return write_synthetic_pouring_dataset(path, n_episodes=n_episodes,
+                                               episode_length=episode_length,
+                                               image_shape=image_shape, seed=seed, **kwargs)
+
+    return write

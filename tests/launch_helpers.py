@@ -8,16 +8,13 @@ import sys
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from helpers import REPO, TRAIN_CONFIG, compose_config
 
 from diffpour.common.checkpoint import load_checkpoint
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     LOG_FILE,
     TrainDiffusionUnetHybridWorkspace,
 )
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def free_port() -> int:
@@ -52,9 +49,7 @@ def tiny_overrides(dataset_path) -> list[str]:
 
 
 def compose_train_config(*overrides: str):
-    GlobalHydra.instance().clear()  # in case another test left Hydra initialised
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        return compose(config_name="train_diffusion_unet_hybrid", overrides=list(overrides))
+    return compose_config(TRAIN_CONFIG, *overrides)
 
 
 def train_in_process(output_dir, *overrides: str) -> tuple[dict, dict]:

@@ -21,7 +21,6 @@ from launch_helpers import (
 )
 
 from diffpour.common.checkpoint import PAUSE_ENV, load_checkpoint
-from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import LOG_FILE
 
 COMMON = ["training.num_epochs=2", "training.checkpoint_every=1", "training.lr_warmup_steps=0",
@@ -29,10 +28,8 @@ COMMON = ["training.num_epochs=2", "training.checkpoint_every=1", "training.lr_w
 
 
 @pytest.fixture(scope="module")
-def dataset_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "pouring.zarr"
-    return write_synthetic_pouring_dataset(path, n_episodes=4, episode_length=24,
-                                           image_shape=(48, 64), seed=11)
+def dataset_path(synthetic_store):
+    return synthetic_store(seed=11)
 
 
 def _children(pid: int) -> list[int]:

@@ -13,7 +13,6 @@ from diffpour.common import batch_shard
 from diffpour.common.config import instantiate
 from diffpour.common.distributed import DistInfo, info_from_env
 from diffpour.common.rank_sampler import RankBatchSampler, split_rows
-from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.policy.loading import build_policy
 from diffpour.workspace.launchers import check_command_line
 
@@ -81,9 +80,8 @@ def test_a_shard_draws_its_rows_of_the_global_draws_and_keeps_the_stream_in_step
             batch_shard.randn((6, 2))
 
 
-def test_a_split_batch_has_the_loss_and_gradients_of_the_whole(tmp_path, one_torch_thread):
-    path = write_synthetic_pouring_dataset(tmp_path / "d.zarr", n_episodes=2, episode_length=16,
-                                           image_shape=(48, 64), seed=2)
+def test_a_split_batch_has_the_loss_and_gradients_of_the_whole(synthetic_store, one_torch_thread):
+    path = synthetic_store(seed=2, n_episodes=2, episode_length=16)
     cfg = compose_train_config(*tiny_overrides(path))
     torch.manual_seed(0)
     policy = build_policy(cfg).train()  # random crops too

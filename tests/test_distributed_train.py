@@ -9,7 +9,6 @@ import pytest
 from launch_helpers import assert_trained_alike, run, tiny_overrides, torchrun, train_in_process
 
 from diffpour.common.checkpoint import load_checkpoint
-from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import LOG_FILE
 
 # 3 batches an epoch in accumulation groups of 2 (the second group has one batch), so the
@@ -19,10 +18,8 @@ COMMON = ["training.num_epochs=2", "training.gradient_accumulate_every=2",
 
 
 @pytest.fixture(scope="module")
-def dataset_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "pouring.zarr"
-    return write_synthetic_pouring_dataset(path, n_episodes=4, episode_length=24,
-                                           image_shape=(48, 64), seed=7)
+def dataset_path(synthetic_store):
+    return synthetic_store(seed=7)
 
 
 def _train(dataset_path, output_dir, *overrides):

@@ -17,8 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from helpers import TRAIN_CONFIG, compose_config
 
 from diffpour.analysis.subtask_report import SUBTASKS
 from diffpour.common.checkpoint import load_checkpoint
@@ -37,7 +36,6 @@ from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     TrainDiffusionUnetHybridWorkspace,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 SIZE = (48, 64)  # the tiny preset's camera size, so the demonstration also trains a checkpoint
 FEW_GRAINS = {"n_grains": (30, 40)}
 # What the task config's runner uses (terminate_on_failure) on the demonstration's scene.
@@ -309,13 +307,11 @@ def test_oracle_through_the_runner_with_latency(demo, tmp_path):
 def test_eval_rolls_out_ema_weights_with_the_checkpoint_normalizer_and_centre_crops(
     demo, tmp_path, monkeypatch, one_torch_thread
 ):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        train_cfg = compose(config_name="train_diffusion_unet_hybrid", overrides=[
-            "task=sim_pouring", "+experiment=tiny", f"task.dataset_path={demo.path}",
-            "task.dataset.n_demonstrations=1", "logging.mode=disabled",
-            "training.num_epochs=1", "training.rollout_every=1000",
-        ])
+    train_cfg = compose_config(
+        TRAIN_CONFIG, "task=sim_pouring", "+experiment=tiny", f"task.dataset_path={demo.path}",
+        "task.dataset.n_demonstrations=1", "logging.mode=disabled",
+        "training.num_epochs=1", "training.rollout_every=1000",
+    )
     TrainDiffusionUnetHybridWorkspace(train_cfg, output_dir=tmp_path / "run").run()
     path = tmp_path / "run" / "checkpoints" / "latest.ckpt"
     checkpoint = load_checkpoint(path)
@@ -331,9 +327,7 @@ def test_eval_rolls_out_ema_weights_with_the_checkpoint_normalizer_and_centre_cr
     overrides = [f"checkpoint={path}", f"output_dir={tmp_path / 'eval'}", "n_trials=1",
                  "task.eval_runner.max_steps=6", "task.eval_runner.n_videos=0",
                  "task.eval_runner.n_workers=1"]
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        eval_cfg = compose(config_name="eval", overrides=overrides)
+    eval_cfg = compose_config("eval", *overrides)
     log = evaluate(eval_cfg, overrides)
     assert log["use_ema"] and log["trials"][0]["steps"] == 6
 

@@ -6,41 +6,25 @@ real MuJoCo task while training stays seconds long.
 """
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import cv2
 import pytest
+from helpers import run_script
 
-from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.sim.subtasks import FAILURES
 
-REPO = Path(__file__).resolve().parents[1]
 VARIANTS = ("single_view", "multi_view", "multi_view_torque")
 SIM_EVAL = ["task=sim_pouring", "task.image_shape=[3,48,64]", "task.eval_runner.max_steps=24",
             "task.eval_runner.n_videos=2"]
 
 
-def _run(script, *args, timeout=300):
-    proc = subprocess.run(
-        [sys.executable, script, *args], cwd=REPO, capture_output=True, text=True,
-        timeout=timeout, env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    return proc.stdout + proc.stderr
-
-
 @pytest.fixture(scope="module")
-def sweep_dir(tmp_path_factory):
-    data = write_synthetic_pouring_dataset(
-        tmp_path_factory.mktemp("data") / "pouring.zarr", n_episodes=3, episode_length=20,
-        image_shape=(48, 64), seed=3,
-    )
+def sweep_dir(tmp_path_factory, synthetic_store):
+    data = synthetic_store(seed=3, n_episodes=3, episode_length=20)
     sweep = tmp_path_factory.mktemp("sweep")
-    _run("train.py", "-m", "obs=" + ",".join(VARIANTS), "task=kuka_pouring", "+experiment=tiny",
-         f"task.dataset_path={data}", f"hydra.sweep.dir={sweep}", "training.num_epochs=1")
+    run_script("train.py", "-m", "obs=" + ",".join(VARIANTS), "task=kuka_pouring",
+               "+experiment=tiny", f"task.dataset_path={data}", f"hydra.sweep.dir={sweep}",
+               "training.num_epochs=1", timeout=300)
     return sweep
 
 
@@ -51,8 +35,8 @@ def _checkpoint(sweep, variant):
 
 def test_eval_rolls_out_a_checkpoint_and_writes_log_table_and_videos(sweep_dir, tmp_path):
     out = tmp_path / "eval"
-    stdout = _run("eval.py", f"checkpoint={_checkpoint(sweep_dir, 'multi_view_torque')}",
-                  f"output_dir={out}", "n_trials=2", *SIM_EVAL)
+    proc = run_script("eval.py", f"checkpoint={_checkpoint(sweep_dir, 'multi_view_torque')}",
+                      f"output_dir={out}", "n_trials=2", *SIM_EVAL, timeout=300)
     log = json.loads((out / "eval_log.json").read_text())
     assert log["n_trials"] == 2 and len(log["trials"]) == 2
     seeds = [t["seed"] for t in log["trials"]]
@@ -66,7 +50,7 @@ def test_eval_rolls_out_a_checkpoint_and_writes_log_table_and_videos(sweep_dir, 
         assert all(latency > 0 for latency in trial["inference_latency_s"])
     table = (out / "subtask_table.md").read_text()
     assert "Right Grasp (Empty)" in table and "| 2 |" in table
-    assert "Right Grasp (Empty)" in stdout
+    assert "Right Grasp (Empty)" in proc.stdout + proc.stderr
     videos = sorted((out / "videos").glob("*.mp4"))
     assert len(videos) == 2
     capture = cv2.VideoCapture(str(videos[0]))
@@ -75,11 +59,8 @@ def test_eval_rolls_out_a_checkpoint_and_writes_log_table_and_videos(sweep_dir, 
 
 
 def test_n_trials_is_refused_for_an_offline_task(sweep_dir, tmp_path):
-    proc = subprocess.run(
-        [sys.executable, "eval.py", f"checkpoint={_checkpoint(sweep_dir, 'single_view')}",
-         f"output_dir={tmp_path}", "n_trials=3"],
-        cwd=REPO, capture_output=True, text=True, timeout=120,
-    )
+    proc = run_script("eval.py", f"checkpoint={_checkpoint(sweep_dir, 'single_view')}",
+                      f"output_dir={tmp_path}", "n_trials=3", timeout=120, check=False)
     assert proc.returncode != 0
     assert "n_trials=3 applies to simulation rollouts" in proc.stderr
 
@@ -88,11 +69,8 @@ def test_sampling_with_another_prediction_type_than_the_weights_learnt_is_refuse
     sweep_dir, tmp_path
 ):
     checkpoint = _checkpoint(sweep_dir, VARIANTS[0])
-    proc = subprocess.run(
-        [sys.executable, "eval.py", f"checkpoint={checkpoint}", f"output_dir={tmp_path}",
-         "policy.noise_scheduler.prediction_type=sample"],
-        cwd=REPO, capture_output=True, text=True, timeout=120,
-    )
+    proc = run_script("eval.py", f"checkpoint={checkpoint}", f"output_dir={tmp_path}",
+                      "policy.noise_scheduler.prediction_type=sample", timeout=120, check=False)
     assert proc.returncode != 0
     assert "'prediction_type': 'epsilon'" in proc.stderr
     assert "'prediction_type': 'sample'" in proc.stderr
@@ -101,8 +79,9 @@ def test_sampling_with_another_prediction_type_than_the_weights_learnt_is_refuse
 
 def test_sweep_evaluation_writes_one_row_per_variant(sweep_dir):
     # Sampling with DDIM in a few steps: the sampler is swapped at evaluation time.
-    _run("eval.py", f"sweep_dir={sweep_dir}", "n_trials=1", "task.eval_runner.n_videos=0",
-         "noise_scheduler=ddim", "policy.num_inference_steps=3", *SIM_EVAL[:3])
+    run_script("eval.py", f"sweep_dir={sweep_dir}", "n_trials=1", "task.eval_runner.n_videos=0",
+               "noise_scheduler=ddim", "policy.num_inference_steps=3", *SIM_EVAL[:3],
+               timeout=300)
     (report_dir,) = [p for p in sweep_dir.iterdir() if p.name.startswith("eval_")]
     table = (report_dir / "ablation_table.md").read_text()
     rows = [line for line in table.splitlines() if line.startswith("| obs-")]

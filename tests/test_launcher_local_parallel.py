@@ -4,14 +4,11 @@ import pytest
 from launch_helpers import evaluate_sweep, read_log, run, tiny_overrides, train_py
 
 from diffpour.analysis.ablation_report import find_sweep_runs
-from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 
 
 @pytest.fixture(scope="module")
-def dataset_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "pouring.zarr"
-    return write_synthetic_pouring_dataset(path, n_episodes=4, episode_length=24,
-                                           image_shape=(48, 64), seed=13)
+def dataset_path(synthetic_store):
+    return synthetic_store(seed=13)
 
 
 def test_local_parallel_sweep_runs_its_jobs_side_by_side(tmp_path, dataset_path):

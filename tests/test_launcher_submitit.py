@@ -3,10 +3,8 @@ local executor whose job trains on two ranks (as a Slurm job with two GPUs would
 
 import hydra
 import pytest
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from helpers import TRAIN_CONFIG, compose_config
 from launch_helpers import (
-    REPO,
     evaluate_sweep,
     read_log,
     run,
@@ -16,23 +14,17 @@ from launch_helpers import (
 )
 
 from diffpour.analysis.ablation_report import find_sweep_runs
-from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 
 
 @pytest.fixture(scope="module")
-def dataset_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "pouring.zarr"
-    return write_synthetic_pouring_dataset(path, n_episodes=4, episode_length=24,
-                                           image_shape=(48, 64), seed=17)
+def dataset_path(synthetic_store):
+    return synthetic_store(seed=17)
 
 
 def test_slurm_launcher_takes_partition_gpus_time_and_memory_from_the_config(tmp_path):
-    GlobalHydra.instance().clear()  # in case another test left Hydra initialised
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        cfg = compose(config_name="train_diffusion_unet_hybrid", return_hydra_config=True,
-                      overrides=["hydra/launcher=slurm", "hydra.launcher.partition=gpu",
-                                 "hydra.launcher.gpus_per_node=4", "hydra.launcher.mem_gb=200",
-                                 f"hydra.sweep.dir={tmp_path}"])
+    cfg = compose_config(TRAIN_CONFIG, "hydra/launcher=slurm", "hydra.launcher.partition=gpu",
+                         "hydra.launcher.gpus_per_node=4", "hydra.launcher.mem_gb=200",
+                         f"hydra.sweep.dir={tmp_path}", return_hydra_config=True)
     launcher = hydra.utils.instantiate(cfg.hydra.launcher)
     assert type(launcher).__name__ == "SlurmLauncher"
     params = launcher.params

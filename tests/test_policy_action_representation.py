@@ -1,16 +1,9 @@
 """action_representation: relative joint targets in training, absolute ones out of the policy."""
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
-from diffusers import DDPMScheduler
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from helpers import compose_config, run_script, seeded, tiny_policy, tiny_scheduler
 
 from diffpour.common.checkpoint import load_checkpoint
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
@@ -21,13 +14,10 @@ from diffpour.model.common.action_representation import (
     to_relative,
 )
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
-from diffpour.model.vision.multi_image_obs_encoder import MultiImageObsEncoder
-from diffpour.policy.diffusion_unet_hybrid_image_policy import DiffusionUnetHybridImagePolicy
 from diffpour.policy.loading import config_from_checkpoint
 from diffpour.real_world.policy_server import load_policy_from_checkpoint
 from diffpour.workspace.evaluate import evaluate
 
-REPO = Path(__file__).resolve().parents[1]
 JOINTS = 14
 META = {
     "obs": {
@@ -40,21 +30,9 @@ META = {
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def seeded(seed):
-    return torch.Generator().manual_seed(seed)
-
-
 def make_policy(representation="relative", prediction_type="sample"):
-    torch.manual_seed(0)
-    scheduler = DDPMScheduler(
-        num_train_timesteps=100, beta_schedule="squaredcos_cap_v2",
-        prediction_type=prediction_type, clip_sample=True,
-    )
-    return DiffusionUnetHybridImagePolicy(
-        META, scheduler, MultiImageObsEncoder(META, None), horizon=8, n_action_steps=6,
-        n_obs_steps=3, diffusion_step_embed_dim=32, down_dims=(32, 64), kernel_size=3,
-        n_groups=8, action_representation=representation,
-    )
+    return tiny_policy(META, tiny_scheduler("ddpm", prediction_type), seed=0,
+                       action_representation=representation)
 
 
 def test_round_trip_leaves_grippers_untouched():
@@ -169,23 +147,12 @@ def test_policy_overfits_relative_targets_and_returns_absolute_ones(overfit):
     assert error < 0.1 * (action - action.mean(0)).abs().mean(), error
 
 
-def _eval_config(*overrides):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        return compose(config_name="eval", overrides=list(overrides))
-
-
 def test_train_py_records_relative_and_eval_and_serving_load_it(store, tmp_path):
     run_dir = tmp_path / "run"
-    proc = subprocess.run(
-        [sys.executable, "train.py", "+experiment=tiny", "action_representation=relative",
-         "task=kuka_pouring", "obs=single_view", f"task.dataset_path={store}",
-         "task.image_shape=[3,12,16]", "crop_shape=[10,14]", "training.num_epochs=1",
-         "logging.mode=disabled", f"hydra.run.dir={run_dir}"],
-        cwd=REPO, capture_output=True, text=True, timeout=240,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    run_script("train.py", "+experiment=tiny", "action_representation=relative",
+               "task=kuka_pouring", "obs=single_view", f"task.dataset_path={store}",
+               "task.image_shape=[3,12,16]", "crop_shape=[10,14]", "training.num_epochs=1",
+               "logging.mode=disabled", f"hydra.run.dir={run_dir}")
     path = run_dir / "checkpoints" / "latest.ckpt"
     checkpoint = load_checkpoint(path)
     stored = config_from_checkpoint(checkpoint, resolved=True)
@@ -205,8 +172,8 @@ def test_train_py_records_relative_and_eval_and_serving_load_it(store, tmp_path)
     torch.testing.assert_close(out["action_pred"], expected)
 
     overrides = [f"checkpoint={path}", f"output_dir={tmp_path / 'eval'}"]
-    log = evaluate(_eval_config(*overrides), overrides)
+    log = evaluate(compose_config("eval", *overrides), overrides)
     assert log["metrics"]["offline/action_mse"] > 0
     refused = [*overrides, "action_representation=absolute"]
     with pytest.raises(ValueError, match=r"'action_representation': 'relative'"):
-        evaluate(_eval_config(*refused), refused)
+        evaluate(compose_config("eval", *refused), refused)

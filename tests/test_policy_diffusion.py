@@ -2,38 +2,12 @@
 
 import pytest
 import torch
-from diffusers import DDIMScheduler, DDPMScheduler
+from helpers import IMAGE_META, seeded, tiny_policy
+from helpers import tiny_scheduler as scheduler
 
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
-from diffpour.model.vision.multi_image_obs_encoder import MultiImageObsEncoder
-from diffpour.model.vision.resnet import get_resnet
-from diffpour.policy.diffusion_unet_hybrid_image_policy import DiffusionUnetHybridImagePolicy
-
-SMALL_UNET = dict(diffusion_step_embed_dim=32, down_dims=(32, 64), kernel_size=3, n_groups=8)
-
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def scheduler(kind="ddpm", prediction_type="epsilon"):
-    cls = DDPMScheduler if kind == "ddpm" else DDIMScheduler
-    return cls(
-        num_train_timesteps=100,
-        beta_schedule="squaredcos_cap_v2",
-        prediction_type=prediction_type,
-        clip_sample=True,
-    )
-
-
-def image_shape_meta():
-    return {
-        "obs": {
-            "camera_0": {"shape": [3, 64, 80], "type": "rgb"},
-            "robot_state": {"shape": [16], "type": "low_dim"},
-            "joint_torque": {"shape": [14], "type": "low_dim"},
-        },
-        "action": {"shape": [16]},
-    }
 
 
 def fitted_normalizer(shape_meta, seed=0):
@@ -53,20 +27,9 @@ def fitted_normalizer(shape_meta, seed=0):
 
 
 def make_policy(noise_scheduler=None, n_latency_steps=0, n_action_steps=6, seed=0):
-    torch.manual_seed(seed)
-    meta = image_shape_meta()
-    encoder = MultiImageObsEncoder(meta, get_resnet("resnet18"), crop_shape=(56, 72))
-    policy = DiffusionUnetHybridImagePolicy(
-        meta,
-        noise_scheduler or scheduler(),
-        encoder,
-        horizon=8,
-        n_action_steps=n_action_steps,
-        n_obs_steps=3,
-        n_latency_steps=n_latency_steps,
-        **SMALL_UNET,
-    )
-    policy.set_normalizer(fitted_normalizer(meta))
+    policy = tiny_policy(IMAGE_META, noise_scheduler, "resnet18", crop_shape=(56, 72), seed=seed,
+                         n_action_steps=n_action_steps, n_latency_steps=n_latency_steps)
+    policy.set_normalizer(fitted_normalizer(IMAGE_META))
     return policy.eval()
 
 
@@ -74,12 +37,8 @@ def random_obs(batch=2, steps=3, seed=0):
     g = torch.Generator().manual_seed(seed)
     return {
         k: torch.rand(batch, steps, *m["shape"], generator=g)
-        for k, m in image_shape_meta()["obs"].items()
+        for k, m in IMAGE_META["obs"].items()
     }
-
-
-def seeded(seed):
-    return torch.Generator().manual_seed(seed)
 
 
 @pytest.mark.parametrize("kind, steps", [("ddpm", 100), ("ddpm", 20), ("ddim", 10)])
@@ -126,12 +85,8 @@ def test_state_dict_round_trip_reproduces_predictions(tmp_path):
     torch.save(policy.state_dict(), path)
     assert any(k.startswith("normalizer.") for k in policy.state_dict())
 
-    meta = image_shape_meta()
-    torch.manual_seed(123)  # different initial weights
-    encoder = MultiImageObsEncoder(meta, get_resnet("resnet18"), crop_shape=(56, 72))
-    fresh = DiffusionUnetHybridImagePolicy(
-        meta, scheduler(), encoder, horizon=8, n_action_steps=6, n_obs_steps=3, **SMALL_UNET
-    )
+    # Different initial weights.
+    fresh = tiny_policy(IMAGE_META, None, "resnet18", crop_shape=(56, 72), seed=123)
     fresh.load_state_dict(torch.load(path, weights_only=True), strict=True)
     fresh.eval()
     obs = random_obs()
@@ -186,19 +141,10 @@ def test_bad_inputs_raise_value_errors_naming_key_and_shapes():
     ):
         policy.compute_loss({"obs": random_obs(), "action": torch.randn(2, 7, 16)})
 
-    meta = image_shape_meta()
-    bare = DiffusionUnetHybridImagePolicy(
-        meta,
-        scheduler(),
-        MultiImageObsEncoder(meta, get_resnet("resnet18"), crop_shape=None),
-        horizon=8,
-        n_action_steps=6,
-        n_obs_steps=3,
-        **SMALL_UNET,
-    )
+    bare = tiny_policy(IMAGE_META, None, "resnet18", crop_shape=None)
     with pytest.raises(RuntimeError, match="set_normalizer"):
         bare.predict_action(random_obs())
-    incomplete = fitted_normalizer(meta)
+    incomplete = fitted_normalizer(IMAGE_META)
     del incomplete.fields["joint_torque"]
     with pytest.raises(ValueError, match="normalizer has no field for \\['joint_torque'\\]"):
         bare.set_normalizer(incomplete)
@@ -229,7 +175,6 @@ def test_loss_trains_encoder_and_unet_and_honours_the_mask(prediction_type):
 def test_policy_overfits_a_few_fixed_windows(overfit):
     # Low-dim observations and sample prediction keep this within a few CPU seconds; the
     # image path and the other prediction types are covered by the tests above.
-    torch.manual_seed(0)
     meta = {
         "obs": {
             "robot_state": {"shape": [16], "type": "low_dim"},
@@ -237,15 +182,7 @@ def test_policy_overfits_a_few_fixed_windows(overfit):
         },
         "action": {"shape": [16]},
     }
-    policy = DiffusionUnetHybridImagePolicy(
-        meta,
-        scheduler("ddpm", "sample"),
-        MultiImageObsEncoder(meta, None),
-        horizon=8,
-        n_action_steps=6,
-        n_obs_steps=3,
-        **SMALL_UNET,
-    )
+    policy = tiny_policy(meta, scheduler("ddpm", "sample"), seed=0)
     g = seeded(1)
     state = torch.rand(4, 3, 16, generator=g) * 2 - 1
     torque = torch.randn(4, 3, 14, generator=g) * 5

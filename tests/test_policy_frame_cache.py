@@ -1,13 +1,10 @@
 """policy.cache_frames: every camera frame is encoded once while it stays in the history,
 with the actions of encoding all n_obs_steps frames at every call."""
 
-from pathlib import Path
-
 import pytest
 import torch
 from diffusers import DDIMScheduler
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from helpers import TRAIN_CONFIG, compose_config
 from torch import nn
 
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
@@ -17,7 +14,6 @@ from diffpour.policy.diffusion_unet_hybrid_image_policy import DiffusionUnetHybr
 from diffpour.policy.loading import build_policy
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-REPO = Path(__file__).resolve().parents[1]
 CAMERAS = ("camera_0", "camera_1")
 META = {
     "obs": {**{cam: {"shape": [3, 24, 32], "type": "rgb"} for cam in CAMERAS},
@@ -128,10 +124,7 @@ def test_reset_new_weights_modes_and_episodes_encode_afresh():
 
 
 def test_cache_frames_is_a_policy_option_of_the_config():
-    GlobalHydra.instance().clear()  # in case another test left Hydra initialised
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        cfg = compose(config_name="train_diffusion_unet_hybrid",
-                      overrides=["task=kuka_pouring", "+experiment=tiny"])
+    cfg = compose_config(TRAIN_CONFIG, "task=kuka_pouring", "+experiment=tiny")
     assert build_policy(cfg).frame_cache is None
     cfg.policy.cache_frames = True
     assert build_policy(cfg).frame_cache is not None

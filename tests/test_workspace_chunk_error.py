@@ -3,15 +3,12 @@ a tiny training run's log (and the offline eval runner's metrics, which share it
 
 import json
 import math
-from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from helpers import tiny_config
 
 from diffpour.common.config import instantiate
-from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.env_runner.offline_eval import (
     OfflineActionErrorRunner,
     executed_chunk_errors,
@@ -22,7 +19,6 @@ from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     TrainDiffusionUnetHybridWorkspace,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 KEYS = ("val_chunk_error", "val_hold_still_error", "val_chunk_error_vs_hold_still")
 B, HORIZON, TO, TA, DIM, JOINTS = 3, 8, 3, 4, 16, 14
 
@@ -79,20 +75,12 @@ def test_only_the_executed_steps_count():
     assert math.isnan(hold_still_summary(chunk, hold_still)["chunk_error_vs_hold_still"])
 
 
-def test_tiny_training_run_logs_the_chunk_error_against_holding_still(tmp_path, one_torch_thread):
-    dataset_path = write_synthetic_pouring_dataset(
-        tmp_path / "pouring.zarr", n_episodes=4, episode_length=24, image_shape=(48, 64), seed=2
-    )
-    GlobalHydra.instance().clear()  # in case another test left Hydra initialised
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        cfg = compose(
-            config_name="train_diffusion_unet_hybrid",
-            overrides=[
-                "task=kuka_pouring", "+experiment=tiny", f"task.dataset_path={dataset_path}",
-                "logging.mode=disabled", "training.num_epochs=1", "training.sample_every=1",
-                "training.max_sample_batches=1",
-            ],
-        )
+def test_tiny_training_run_logs_the_chunk_error_against_holding_still(
+    tmp_path, synthetic_store, one_torch_thread
+):
+    dataset_path = synthetic_store(seed=2)
+    cfg = tiny_config(dataset_path, "training.num_epochs=1", "training.sample_every=1",
+                      "training.max_sample_batches=1")
     workspace = TrainDiffusionUnetHybridWorkspace(cfg, output_dir=tmp_path / "run")
     workspace.run()
     records = [json.loads(line) for line in (tmp_path / "run" / LOG_FILE).read_text().splitlines()]

@@ -1,15 +1,11 @@
 """End to end through the real entry points: the ablation sweep, resume, eval, bad input."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from helpers import compose_config, run_script, tiny_config
 
 from diffpour.common.checkpoint import CheckpointError, load_checkpoint
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
@@ -20,7 +16,6 @@ from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     TrainDiffusionUnetHybridWorkspace,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 VARIANTS = {
     "single_view": ["camera_0", "robot_state"],
     "multi_view": ["camera_0", "camera_1", "camera_2", "robot_state"],
@@ -28,42 +23,30 @@ VARIANTS = {
 }
 
 
-def _run(script, *args, timeout=240):
-    # One thread per process: tiny models, and a shared machine punishes oversubscription.
-    proc = subprocess.run(
-        [sys.executable, script, *args], cwd=REPO, capture_output=True, text=True,
-        timeout=timeout, env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    return proc.returncode, proc.stdout + proc.stderr
-
-
-def _sweep(dataset_path, sweep_dir, *extra):
-    return _run(
+def _sweep(dataset_path, sweep_dir, *extra) -> str:
+    proc = run_script(
         "train.py", "-m", "obs=" + ",".join(VARIANTS), "task=kuka_pouring", "+experiment=tiny",
         f"task.dataset_path={dataset_path}", f"hydra.sweep.dir={sweep_dir}",
         "logging.mode=offline", "training.num_epochs=2", *extra,
     )
+    return proc.stdout + proc.stderr
 
 
 @pytest.fixture(scope="module")
-def dataset_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "pouring.zarr"
-    return write_synthetic_pouring_dataset(path, n_episodes=4, episode_length=24,
-                                           image_shape=(48, 64), seed=1)
+def dataset_path(synthetic_store):
+    return synthetic_store(seed=1)
 
 
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory, dataset_path):
     """The ablation sweep, stopped after one epoch and resumed to two."""
     sweep_dir = tmp_path_factory.mktemp("sweep")
-    rc, out = _sweep(dataset_path, sweep_dir, "training.max_epochs_per_run=1")
-    assert rc == 0, out
+    _sweep(dataset_path, sweep_dir, "training.max_epochs_per_run=1")
     first = {
         variant: load_checkpoint(_run_dir(sweep_dir, variant) / "checkpoints" / "latest.ckpt")
         for variant in VARIANTS
     }
-    rc, resumed_out = _sweep(dataset_path, sweep_dir)
-    assert rc == 0, resumed_out
+    resumed_out = _sweep(dataset_path, sweep_dir)
     return sweep_dir, first, resumed_out
 
 
@@ -108,9 +91,8 @@ def test_sweep_trains_checkpoints_and_resumes_every_variant(sweep):
 def test_eval_py_reports_per_dimension_action_error(sweep, tmp_path):
     run_dir = _run_dir(sweep[0], "multi_view_torque")
     out_dir = tmp_path / "eval"
-    rc, out = _run("eval.py", f"checkpoint={run_dir / 'checkpoints' / 'latest.ckpt'}",
-                   f"output_dir={out_dir}")
-    assert rc == 0, out
+    run_script("eval.py", f"checkpoint={run_dir / 'checkpoints' / 'latest.ckpt'}",
+               f"output_dir={out_dir}")
     log = json.loads((out_dir / EVAL_LOG).read_text())
     assert log["obs"] == "multi_view_torque" and log["use_ema"] is True
     assert log["epoch"] == 2
@@ -122,12 +104,6 @@ def test_eval_py_reports_per_dimension_action_error(sweep, tmp_path):
     assert list(detail["action_mse_per_dim"]) == KUKA_ACTION_NAMES
 
 
-def _eval_config(*overrides):
-    GlobalHydra.instance().clear()  # in case another test left Hydra initialised
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        return compose(config_name="eval", overrides=list(overrides))
-
-
 def test_eval_uses_the_checkpoints_own_config_and_weights(sweep, tmp_path, one_torch_thread):
     checkpoint = _run_dir(sweep[0], "single_view") / "checkpoints" / "latest.ckpt"
     logs = {}
@@ -135,7 +111,7 @@ def test_eval_uses_the_checkpoints_own_config_and_weights(sweep, tmp_path, one_t
         overrides = [f"checkpoint={checkpoint}", f"output_dir={tmp_path / use_ema}",
                      f"use_ema={use_ema}", "policy.num_inference_steps=4"]
         # The current default obs variant (multi_view_torque) must not leak into the eval.
-        logs[use_ema] = evaluate(_eval_config(*overrides), overrides)
+        logs[use_ema] = evaluate(compose_config("eval", *overrides), overrides)
     assert logs["true"]["obs"] == "single_view"
     assert logs["true"]["overrides"] == ["policy.num_inference_steps=4"]
     assert "num_inference_steps: 4" in (tmp_path / "true" / "eval_config.yaml").read_text()
@@ -148,11 +124,11 @@ def test_eval_refuses_overrides_the_checkpoint_does_not_fit(sweep, tmp_path, one
     overrides = [*base, "obs=multi_view_torque"]
     with pytest.raises(ValueError, match=r"trained with obs=multi_view .*\['obs=multi_view_"
                        r"torque'\] ask for .*'joint_torque': \[14\]"):
-        evaluate(_eval_config(*overrides), overrides)
+        evaluate(compose_config("eval", *overrides), overrides)
     overrides = [*base, "policy.down_dims=[8,16]"]
     with pytest.raises(CheckpointError, match=r"does not fit the requested config: 2 missing: "
                        r".*resized: model\..*\(checkpoint \[16, 16, 3\], config \[8, 16, 3\]\)"):
-        evaluate(_eval_config(*overrides), overrides)
+        evaluate(compose_config("eval", *overrides), overrides)
     assert not (tmp_path / EVAL_LOG).exists()
 
 
@@ -161,14 +137,7 @@ def test_dataset_that_does_not_fit_the_variant_stops_before_training(tmp_path, o
         tmp_path / "one_camera.zarr", n_episodes=2, episode_length=12, image_shape=(48, 64),
         cameras=("camera_0",),
     )
-    GlobalHydra.instance().clear()  # in case another test left Hydra initialised
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        cfg = compose(
-            config_name="train_diffusion_unet_hybrid",
-            overrides=["task=kuka_pouring", "+experiment=tiny", "obs=multi_view",
-                       f"task.dataset_path={single_camera}",
-                       "logging.mode=disabled"],
-        )
+    cfg = tiny_config(single_camera, "obs=multi_view")
     workspace = TrainDiffusionUnetHybridWorkspace(cfg, output_dir=tmp_path / "run")
     before = {k: v.clone() for k, v in workspace.model.state_dict().items()}
     with pytest.raises(ValueError, match=r"(?s)one_camera.zarr.*camera_1.*camera_2"):
@@ -178,8 +147,9 @@ def test_dataset_that_does_not_fit_the_variant_stops_before_training(tmp_path, o
 
 
 def test_unknown_variant_lists_the_available_ones():
-    rc, out = _run("train.py", "obs=stereo_view", "--cfg", "job")
-    assert rc != 0
+    proc = run_script("train.py", "obs=stereo_view", "--cfg", "job", check=False)
+    assert proc.returncode != 0
+    out = proc.stdout + proc.stderr
     assert "Could not find 'obs/stereo_view'" in out
     for variant in VARIANTS:
         assert f"\t{variant}\n" in out

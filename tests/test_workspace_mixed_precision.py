@@ -1,44 +1,27 @@
 """training.mixed_precision (bf16 autocast), channels-last image encoders, thread settings."""
 
 import math
-from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from helpers import tiny_config
 from torch.utils.data import DataLoader
 
 from diffpour.common.checkpoint import load_checkpoint
 from diffpour.common.config import instantiate
 from diffpour.common.precision import autocast, check_mixed_precision
-from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.model.vision.multi_image_obs_encoder import MultiImageObsEncoder
 from diffpour.model.vision.resnet import get_resnet
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     TrainDiffusionUnetHybridWorkspace,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def dataset_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "pouring.zarr"
-    return write_synthetic_pouring_dataset(path, n_episodes=4, episode_length=24,
-                                           image_shape=(48, 64), seed=5)
-
-
-def _config(dataset_path, *overrides):
-    GlobalHydra.instance().clear()  # in case another test left Hydra initialised
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        return compose(
-            config_name="train_diffusion_unet_hybrid",
-            overrides=["task=kuka_pouring", "+experiment=tiny",
-                       f"task.dataset_path={dataset_path}", "logging.mode=disabled",
-                       *overrides],
-        )
+def dataset_path(synthetic_store):
+    return synthetic_store(seed=5)
 
 
 def _policy_and_batch(cfg):
@@ -57,9 +40,9 @@ def _seeded_loss(workspace, batch, mode):
 
 
 def test_bf16_run_trains_fp32_weights_and_writes_an_fp32_checkpoint(dataset_path, tmp_path):
-    cfg = _config(dataset_path, "training.mixed_precision=bf16", "training.num_epochs=1",
-                  "training.max_train_steps=2", "training.sample_every=100",
-                  "training.rollout_every=100")
+    cfg = tiny_config(dataset_path, "training.mixed_precision=bf16", "training.num_epochs=1",
+                      "training.max_train_steps=2", "training.sample_every=100",
+                      "training.rollout_every=100")
     workspace = TrainDiffusionUnetHybridWorkspace(cfg, output_dir=tmp_path)
     before = {k: v.clone() for k, v in workspace.model.state_dict().items()}
     seen = {"train": set(), "val": set()}
@@ -83,7 +66,7 @@ def test_bf16_run_trains_fp32_weights_and_writes_an_fp32_checkpoint(dataset_path
 
 
 def test_bf16_and_fp32_losses_of_one_batch_agree(dataset_path):
-    workspace, batch = _policy_and_batch(_config(dataset_path))
+    workspace, batch = _policy_and_batch(tiny_config(dataset_path))
     fp32 = _seeded_loss(workspace, batch, "no")
     bf16 = _seeded_loss(workspace, batch, "bf16")
     assert fp32.dtype == bf16.dtype == torch.float32
@@ -92,7 +75,7 @@ def test_bf16_and_fp32_losses_of_one_batch_agree(dataset_path):
 
 
 def test_bad_mixed_precision_value_names_key_allowed_and_found(dataset_path):
-    cfg = _config(dataset_path, "training.mixed_precision=fp16")
+    cfg = tiny_config(dataset_path, "training.mixed_precision=fp16")
     with pytest.raises(ValueError, match=r"training.mixed_precision must be one of "
                        r"\['bf16', 'no'\], found 'fp16'"):
         TrainDiffusionUnetHybridWorkspace(cfg)
@@ -104,15 +87,15 @@ def test_bad_mixed_precision_value_names_key_allowed_and_found(dataset_path):
 
 def test_threads_are_applied_before_the_model_is_built(dataset_path):
     torch.set_num_threads(2)  # the fixture restores the previous setting
-    cfg = _config(dataset_path, "training.num_threads=1",
-                  f"training.num_interop_threads={torch.get_num_interop_threads()}")
+    cfg = tiny_config(dataset_path, "training.num_threads=1",
+                      f"training.num_interop_threads={torch.get_num_interop_threads()}")
     TrainDiffusionUnetHybridWorkspace(cfg)
     assert torch.get_num_threads() == 1
 
 
 def test_channels_last_policy_matches_the_default_layout(dataset_path):
-    default, batch = _policy_and_batch(_config(dataset_path))
-    fast, _ = _policy_and_batch(_config(dataset_path, "policy.obs_encoder.channels_last=true"))
+    default, batch = _policy_and_batch(tiny_config(dataset_path))
+    fast, _ = _policy_and_batch(tiny_config(dataset_path, "policy.obs_encoder.channels_last=true"))
     convs = [m for m in fast.model.obs_encoder.rgb_models.modules()
              if isinstance(m, torch.nn.Conv2d)]
     assert convs and all(c.weight.is_contiguous(memory_format=torch.channels_last)

@@ -1,22 +1,16 @@
 """The study's recipes compose and build their policies: sim_low_dim, and sim_image for every
 variant of the thesis's comparison (the sweep the README runs)."""
 
-from pathlib import Path
-
 import pytest
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from helpers import TRAIN_CONFIG, compose_config
 
 from diffpour.policy.loading import build_policy
 
-REPO = Path(__file__).resolve().parents[1]
 COMPARISON = ("single_view", "multi_view", "multi_view_torque", "multi_view_residual_torque")
 
 
 def _compose(*overrides):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        return compose(config_name="train_diffusion_unet_hybrid", overrides=list(overrides))
+    return compose_config(TRAIN_CONFIG, *overrides)
 
 
 def test_sim_low_dim_sees_no_camera_and_predicts_relative_targets():

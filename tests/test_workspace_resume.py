@@ -10,24 +10,18 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from helpers import REPO, tiny_config
 
 from diffpour.common.checkpoint import PAUSE_ENV, load_checkpoint
-from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     LOG_FILE,
     TrainDiffusionUnetHybridWorkspace,
 )
 
-REPO = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(scope="module")
-def dataset_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "pouring.zarr"
-    return write_synthetic_pouring_dataset(path, n_episodes=4, episode_length=24,
-                                           image_shape=(48, 64), seed=3)
+def dataset_path(synthetic_store):
+    return synthetic_store(seed=3)
 
 
 @pytest.fixture
@@ -39,21 +33,8 @@ def deterministic():
 
 
 def _config(dataset_path, *overrides):
-    GlobalHydra.instance().clear()  # in case another test left Hydra initialised
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        return compose(
-            config_name="train_diffusion_unet_hybrid",
-            overrides=[
-                "task=kuka_pouring", "+experiment=tiny",
-                f"task.dataset_path={dataset_path}",
-                "logging.mode=disabled",
-                "training.deterministic=true",
-                "training.num_epochs=4",
-                "training.checkpoint_every=1",
-                "training.sample_every=2",
-                *overrides,
-            ],
-        )
+    return tiny_config(dataset_path, "training.deterministic=true", "training.num_epochs=4",
+                       "training.checkpoint_every=1", "training.sample_every=2", *overrides)
 
 
 def _train(dataset_path, output_dir, *overrides):

@@ -135,11 +135,16 @@ def test_val_split_is_disjoint_and_normalizer_uses_train_only(store):
     np.testing.assert_allclose(norm["action"].input_max.numpy(), train_actions.max(0))
     assert (all_actions.max(0) > train_actions.max(0)).any()  # val data really differs
     torch.testing.assert_close(ds.get_all_actions(), torch.from_numpy(train_actions))
-    # RGB keys pass through unchanged, low-dim obs map into [-1, 1].
+    # RGB keys pass through unchanged; each low-dim obs and the action, through its own
+    # field, maps the training rows onto [-1, 1] ("limits" mode), every dimension end to end.
     img = ds[0]["obs"]["camera_0"]
     torch.testing.assert_close(norm["camera_0"].normalize(img), img)
-    y = norm["robot_state"].normalize(torch.from_numpy(train_actions))
-    assert y.abs().max() <= 1.5
+    for key in ("robot_state", "joint_torque", "action"):
+        rows = np.concatenate([rb.get_episode(e)[key] for e in sorted(train_eps)])
+        y = norm[key].normalize(torch.from_numpy(rows))
+        ones = torch.ones(y.shape[-1])
+        torch.testing.assert_close(y.amin(0), -ones, rtol=0, atol=1e-5, msg=key)
+        torch.testing.assert_close(y.amax(0), ones, rtol=0, atol=1e-5, msg=key)
 
     small = PouringImageDataset(store, SHAPE_META, val_ratio=0.34, seed=5, max_train_episodes=2)
     assert small.train_mask.sum() == 2 and not (small.train_mask & small.val_mask).any()

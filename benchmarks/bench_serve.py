@@ -58,14 +58,15 @@ from omegaconf import OmegaConf
 from diffpour.common.config import apply_obs_variant
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
 from diffpour.policy.loading import build_policy
-from diffpour.real_world import frame_auth, wire
-from diffpour.real_world.fault_clients import BAD_KINDS, bad_client
-from diffpour.real_world.policy_client import (
+from diffpour.real_world.serving import frame_auth, wire
+from diffpour.real_world.serving.config import ServerConfig
+from diffpour.real_world.serving.fault_clients import BAD_KINDS, bad_client
+from diffpour.real_world.serving.policy_client import (
     PolicyClient,
     PolicyConnectionError,
     PolicyServerError,
 )
-from diffpour.real_world.policy_server import PolicyServer
+from diffpour.real_world.serving.server import PolicyServer
 from diffpour.workspace.config_util import resolve_device
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -314,12 +315,12 @@ def main(argv=None) -> dict:
 
     if args.clients is not None or args.sweep:
         return paced(policy, shape_meta, frames, frame_bytes, args)
-    with PolicyServer(policy, shape_meta, port=0) as server:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0)) as server:
         parts, info = round_trips(server.address, frames, args.iters, args.warmup,
                                   desc="act() round trips")
     extra = {}
     if args.auth:
-        with PolicyServer(policy, shape_meta, port=0, secret=SECRET) as server:
+        with PolicyServer(policy, shape_meta, ServerConfig(port=0, secret=SECRET)) as server:
             tagged, _ = round_trips(server.address, frames, args.iters, args.warmup, SECRET,
                                     desc="act() round trips, shared secret")
         extra["auth"] = {"round_trip_ms": summary(tagged["round_trip"]),
@@ -327,12 +328,12 @@ def main(argv=None) -> dict:
                          "tag_and_check_request_ms": tag_cost_ms(frames[0])}
     if args.load:
         # One warning per refused connection: thousands here.
-        logging.getLogger("diffpour.real_world.policy_server").setLevel(logging.ERROR)
-        with PolicyServer(policy, shape_meta, port=0, secret=SECRET, max_connections=64,
-                          auth_timeout_s=2.0) as server:
+        logging.getLogger("diffpour.real_world.serving").setLevel(logging.ERROR)
+        config = ServerConfig(port=0, secret=SECRET, max_connections=64, auth_timeout_s=2.0)
+        with PolicyServer(policy, shape_meta, config) as server:
             quiet = good_clients(server.address, frames, args, bad_threads=0)
             loaded = good_clients(server.address, frames, args, bad_threads=args.bad_threads)
-            alive = server._accept_thread.is_alive() and not server.stopped
+            alive = server.connections.accepting and not server.stopped
         extra["load"] = {"good_clients": args.good, "bad_threads": args.bad_threads,
                          "quiet": quiet, "under_attack": loaded, "server_up": alive}
 
@@ -386,8 +387,8 @@ def main(argv=None) -> dict:
 def paced(policy, shape_meta, frames, frame_bytes: int, args) -> dict:
     """The paced load (--clients / --sweep) on one server of ``policy``."""
     most = args.max_clients if args.sweep else max(args.clients)
-    with PolicyServer(policy, shape_meta, port=0, max_connections=most + 4,
-                      max_sessions=most + 4) as server:
+    config = ServerConfig(port=0, max_connections=most + 4, max_sessions=most + 4)
+    with PolicyServer(policy, shape_meta, config) as server:
         info = server.describe()
         if args.window is None:
             args.window = info["n_action_steps"] / info["control_hz"]

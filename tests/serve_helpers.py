@@ -14,7 +14,7 @@ from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.policy.loading import build_policy
-from diffpour.real_world.policy_client import PolicyClient
+from diffpour.real_world.serving.policy_client import PolicyClient
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 IMAGE_HW = (24, 32)

@@ -15,7 +15,7 @@ from diffpour.model.common.action_representation import (
 )
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
 from diffpour.policy.loading import config_from_checkpoint
-from diffpour.real_world.policy_server import load_policy_from_checkpoint
+from diffpour.real_world.serving.loading import load_policy_from_checkpoint
 from diffpour.workspace.evaluate import evaluate
 
 JOINTS = 14

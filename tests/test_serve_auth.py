@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 from serve_helpers import step_obs, tiny_served_policy
 
-from diffpour.real_world import frame_auth, wire
-from diffpour.real_world.policy_client import (
+from diffpour.real_world.serving import frame_auth, wire
+from diffpour.real_world.serving.config import ServerConfig, is_loopback
+from diffpour.real_world.serving.policy_client import (
     PolicyClient,
     PolicyConnectionError,
     PolicyServerError,
 )
-from diffpour.real_world.policy_server import PolicyServer, is_loopback
+from diffpour.real_world.serving.server import PolicyServer
 
 SECRET = "correct horse battery staple"
 
@@ -30,8 +31,8 @@ def served(tmp_path_factory):
 @pytest.fixture
 def server(served):
     policy, shape_meta, _ = served
-    with PolicyServer(policy, shape_meta, port=0, seed=3, secret=SECRET,
-                      auth_timeout_s=1.0) as srv:
+    with PolicyServer(policy, shape_meta,
+                      ServerConfig(port=0, seed=3, secret=SECRET, auth_timeout_s=1.0)) as srv:
         yield srv
 
 
@@ -47,11 +48,12 @@ def test_a_non_loopback_host_needs_a_secret_or_insecure(served, host, caplog):
     policy, shape_meta, _ = served
     with pytest.raises(ValueError, match=f"host={host!r} is not a loopback address: anyone .* "
                                          "shared secret .* or, on a network you trust, insecure"):
-        PolicyServer(policy, shape_meta, host=host)
+        PolicyServer(policy, shape_meta, ServerConfig(host=host))
     # Constructed, never started: nothing is bound.
-    assert PolicyServer(policy, shape_meta, host=host, secret=SECRET).secret == SECRET.encode()
-    with caplog.at_level(logging.WARNING, logger="diffpour.real_world.policy_server"):
-        insecure = PolicyServer(policy, shape_meta, host=host, insecure=True)
+    with_secret = PolicyServer(policy, shape_meta, ServerConfig(host=host, secret=SECRET))
+    assert with_secret.secret == SECRET.encode()
+    with caplog.at_level(logging.WARNING, logger="diffpour.real_world.serving"):
+        insecure = PolicyServer(policy, shape_meta, ServerConfig(host=host, insecure=True))
     assert insecure.secret is None and insecure.address is None
     assert "without a secret (insecure=true)" in caplog.text
 
@@ -59,7 +61,7 @@ def test_a_non_loopback_host_needs_a_secret_or_insecure(served, host, caplog):
 def test_a_short_secret_is_refused(served):
     policy, shape_meta, _ = served
     with pytest.raises(ValueError, match="at least 16 bytes, found 6"):
-        PolicyServer(policy, shape_meta, secret="hunter")
+        PolicyServer(policy, shape_meta, ServerConfig(secret="hunter"))
     with pytest.raises(ValueError, match="at least 16 bytes, found 3"):
         PolicyClient(secret="abc")
 
@@ -71,7 +73,7 @@ def test_with_the_secret_a_client_is_served_as_without_one(server, served):
         info = client.hello()
         assert info["authenticated"] is True
         tagged, _ = client.act(obs)
-    with PolicyServer(policy, shape_meta, port=0, seed=3) as plain_server:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0, seed=3)) as plain_server:
         with PolicyClient(*plain_server.address, timeout=10.0) as client:
             assert client.hello()["authenticated"] is False
             plain, _ = client.act(obs)
@@ -94,7 +96,7 @@ def test_a_client_with_another_secret_does_not_trust_the_server(server):
 
 def test_a_client_with_a_secret_never_talks_to_a_server_without_one(served):
     policy, shape_meta, rb = served
-    with PolicyServer(policy, shape_meta, port=0) as plain_server:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0)) as plain_server:
         client = PolicyClient(*plain_server.address, timeout=10.0, secret=SECRET)
         for _ in range(2):  # nor on the next call
             with pytest.raises(PolicyServerError, match="runs without a shared secret") as info:

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from diffpour.common.checkpoint import CheckpointError, load_checkpoint
 from diffpour.common.config import apply_obs_variant
@@ -18,9 +20,11 @@ from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset, frames_to_tensor
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.policy.loading import config_from_checkpoint, load_policy
-from diffpour.real_world.policy_client import PolicyClient, PolicyServerError
-from diffpour.real_world.policy_server import PolicyServer
-from diffpour.real_world.serve_policy import make_server, read_secret
+from diffpour.real_world.serve_policy import make_server
+from diffpour.real_world.serving import wire
+from diffpour.real_world.serving.config import ServePolicyConfig, ServerConfig, read_secret
+from diffpour.real_world.serving.policy_client import PolicyClient, PolicyServerError
+from diffpour.real_world.serving.server import PolicyServer
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     TrainDiffusionUnetHybridWorkspace,
 )
@@ -73,7 +77,7 @@ def expected_action(path, rb, t, seed):
 
 def test_server_from_checkpoint_serves_the_ema_policy(checkpoint):
     path, rb = checkpoint
-    with PolicyServer.from_checkpoint(path, device="cpu", port=0) as server:
+    with PolicyServer.from_checkpoint(path, ServerConfig(port=0), device="cpu") as server:
         with PolicyClient(*server.address, timeout=10.0) as client:
             info = client.hello()
             assert sorted(info["shape_meta"]["obs"]) == ["camera_0", "robot_state"]
@@ -117,6 +121,66 @@ def test_cli_secret_comes_from_the_environment_or_a_file(tmp_path, monkeypatch):
     assert read_secret(serve_config("x")) == SECRET
     with pytest.raises(ValueError, match="give the secret once"):
         read_secret(serve_config("x", f"secret_file={secret_file}"))
+
+
+def test_the_config_node_gives_every_server_setting_its_default(monkeypatch):
+    monkeypatch.delenv("DIFFPOUR_POLICY_SECRET", raising=False)
+    node = OmegaConf.load(REPO / "conf" / "serve_policy.yaml")
+    node.checkpoint = "run.ckpt"
+    settings = ServePolicyConfig.from_node(node)
+    assert settings == ServePolicyConfig(checkpoint="run.ckpt")  # the YAML's are the defaults
+    assert set(node) - {"hydra"} == {"checkpoint", "device", "use_ema", "secret_file",
+                                     *ServerConfig.setting_names()}
+
+
+def test_the_config_node_sets_every_server_setting(tmp_path, monkeypatch):
+    monkeypatch.delenv("DIFFPOUR_POLICY_SECRET", raising=False)
+    secret_file = tmp_path / "secret"
+    secret_file.write_text(SECRET)
+    settings = ServePolicyConfig.from_node(serve_config(
+        "x", "host=0.0.0.0", "port=0", "max_header_bytes=4096", "handshake_timeout_s=2",
+        "frame_timeout_s=3", "idle_timeout_s=null", "auth_timeout_s=1.5",
+        "max_connections=2", "max_sessions=3", "session_ttl_s=0", f"secret_file={secret_file}",
+        "seed=4", "control_hz=20", "obs_range_margin=null", "use_ema=false",
+    ))
+    assert settings.checkpoint == "x" and settings.device == "cpu" and not settings.use_ema
+    assert settings.server == ServerConfig(
+        host="0.0.0.0", port=0, max_header_bytes=4096, handshake_timeout_s=2.0,
+        frame_timeout_s=3.0, idle_timeout_s=None, auth_timeout_s=1.5, max_connections=2,
+        max_sessions=3, session_ttl_s=0.0, secret=SECRET, seed=4, control_hz=20.0,
+        obs_range_margin=None,
+    )
+    assert settings.server.secret == SECRET.encode() and SECRET not in repr(settings)
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("+max_header=10", r"unknown key\(s\) \['max_header'\] in the serve_policy config"),
+    ("port=http", "port must be an integer, found 'http'"),
+    ("port=70000", r"port must be in \[0, 65535\], found 70000"),
+    ("max_header_bytes=0", "max_header_bytes must be >= 1, found 0"),
+    ("idle_timeout_s=-1", "idle_timeout_s must be > 0 or None, found -1"),
+    ("frame_timeout_s=soon", "frame_timeout_s must be a number, found 'soon'"),
+    ("insecure=maybe", "insecure must be true or false, found 'maybe'"),
+    ("seed=-1", r"seed must be in \[0, 9223372036854775807\], found -1"),
+    ("checkpoint=???", "checkpoint: missing; give checkpoint=PATH"),
+])
+def test_a_wrong_key_or_value_is_named(override, message, monkeypatch):
+    monkeypatch.delenv("DIFFPOUR_POLICY_SECRET", raising=False)
+    with pytest.raises(ValueError, match=message):
+        ServePolicyConfig.from_node(serve_config("x", override))
+
+
+def test_max_header_bytes_is_the_server_limit(checkpoint):
+    path, _ = checkpoint
+    with PolicyServer.from_checkpoint(path, ServerConfig(port=0, max_header_bytes=256),
+                                      device="cpu") as server:
+        for pad, code in ((100, "hello"), (300, "error")):
+            with socket.create_connection(server.address, timeout=10.0) as sock:
+                wire.send_message(sock, "hello", {"pad": "x" * pad})
+                reply = wire.recv_message(sock)
+            assert reply.type == code, reply
+    assert reply.fields["code"] == "frame_too_large" and reply.fields["fatal"]
+    assert "exceeds the limit of 256 bytes" in reply.fields["message"]
 
 
 def test_cli_serves_on_an_ephemeral_port_and_stops_on_sigint(checkpoint, tmp_path):

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 from serve_helpers import episode, step_obs, tiny_served_policy, wait_for
 
-from diffpour.real_world import frame_auth, wire
-from diffpour.real_world.fault_clients import frame_bytes, reset_on_close, slow_sender
-from diffpour.real_world.policy_client import PolicyClient, PolicyConnectionError
-from diffpour.real_world.policy_server import PolicyServer
+from diffpour.real_world.serving import frame_auth, wire
+from diffpour.real_world.serving.config import ServerConfig
+from diffpour.real_world.serving.fault_clients import frame_bytes, reset_on_close, slow_sender
+from diffpour.real_world.serving.policy_client import PolicyClient, PolicyConnectionError
+from diffpour.real_world.serving.server import PolicyServer
 
 SECRET = "fault test secret, 16+ bytes"
 HANDSHAKE_S = 1.5
@@ -38,11 +39,12 @@ def test_silent_and_trickling_peers_are_closed_at_the_handshake_deadline(served,
     # The first frame a client sends, one byte every 0.25 s: whole only after 17 s or more.
     first = (frame_bytes("auth", {"client_nonce": frame_auth.new_nonce().hex()}, request_id=1)
              if secret else frame_bytes("hello", request_id=1))
-    with PolicyServer(policy, shape_meta, port=0, seed=7, secret=secret, max_connections=3,
-                      handshake_timeout_s=HANDSHAKE_S, auth_timeout_s=3 * HANDSHAKE_S) as server:
+    config = ServerConfig(port=0, seed=7, secret=secret, max_connections=3,
+                          handshake_timeout_s=HANDSHAKE_S, auth_timeout_s=3 * HANDSHAKE_S)
+    with PolicyServer(policy, shape_meta, config) as server:
         address = server.address
         before = episode(address, rb, 0, secret=secret)
-        wait_for(lambda: not server._connections)
+        wait_for(lambda: not server.connections.open_connections)
         with ThreadPoolExecutor(2) as pool:
             slow = [pool.submit(slow_sender, address, data, interval, GIVE_UP_S)
                     for data, interval in ((b"", 0.05), (first, 0.25))]
@@ -57,7 +59,7 @@ def test_silent_and_trickling_peers_are_closed_at_the_handshake_deadline(served,
         assert "timed out in the frame prefix" in trickling.replies[0].fields["message"]
         np.testing.assert_array_equal(np.stack(meanwhile), np.stack(before))
         # Their slots are free again: max_connections clients at once.
-        wait_for(lambda: not server._connections)
+        wait_for(lambda: not server.connections.open_connections)
         clients = [PolicyClient(*address, timeout=30.0, secret=secret) for _ in range(3)]
         assert all(client.hello()["session"] for client in clients)
         for client in clients:
@@ -68,7 +70,7 @@ def test_silent_and_trickling_peers_are_closed_at_the_handshake_deadline(served,
 def test_a_frame_trickled_after_the_handshake_is_cut_at_frame_timeout(served):
     policy, shape_meta, rb = served
     act = frame_bytes("act", arrays=step_obs(rb, 0), request_id=2)
-    with PolicyServer(policy, shape_meta, port=0, frame_timeout_s=1.0) as server:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0, frame_timeout_s=1.0)) as server:
         peer = slow_sender(server.address, act, 0.05, GIVE_UP_S,
                            opening=wire.Message("hello", id=1))
         hello, refusal = peer.replies
@@ -78,21 +80,23 @@ def test_a_frame_trickled_after_the_handshake_is_cut_at_frame_timeout(served):
         assert "frame not complete within frame_timeout_s=1.0 (timed out in the frame" in message
         assert peer.closed_after_s is not None and 0 < peer.bytes_sent < len(act)
         # The session it opened stays for a reconnect.
-        wait_for(lambda: not server._connections)
+        wait_for(lambda: not server.connections.open_connections)
         assert len(server.sessions) == 1
 
 
 def test_an_idle_connection_is_closed_and_the_client_resumes_its_session(served):
     policy, shape_meta, rb = served
     steps = [step_obs(rb, t) for t in range(3)]
-    with PolicyServer(policy, shape_meta, port=0, seed=7, idle_timeout_s=1.0) as server:
+    with PolicyServer(policy, shape_meta,
+                      ServerConfig(port=0, seed=7, idle_timeout_s=1.0)) as server:
         with PolicyClient(*server.address, timeout=30.0) as quiet:
             expected = [quiet.act(step)[0] for step in steps]
-        wait_for(lambda: not server._connections)
+        wait_for(lambda: not server.connections.open_connections)
         client = PolicyClient(*server.address, timeout=30.0)
         session = client.hello()["session"]
         first = [client.act(step)[0] for step in steps[:2]]
-        wait_for(lambda: not server._connections)  # the server ended the idle connection
+        # The server ended the idle connection.
+        wait_for(lambda: not server.connections.open_connections)
         assert client.connected  # unnoticed until the next request
         actions, info = client.act(steps[2])
         assert client.reconnects == 1 and client.resumed and client.session == session
@@ -105,7 +109,7 @@ def test_an_idle_connection_is_closed_and_the_client_resumes_its_session(served)
 def test_a_client_gone_mid_frame_leaves_its_session_for_a_reconnect(served, how):
     policy, shape_meta, rb = served
     steps = [step_obs(rb, t) for t in range(2)]
-    with PolicyServer(policy, shape_meta, port=0, seed=7) as server:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0, seed=7)) as server:
         with PolicyClient(*server.address, timeout=30.0) as quiet:
             expected = [quiet.act(step)[0] for step in steps]
         with socket.create_connection(server.address, timeout=30.0) as sock:
@@ -126,13 +130,13 @@ def test_a_client_gone_mid_frame_leaves_its_session_for_a_reconnect(served, how)
         assert client.resumed and info["history_steps"] == 2
         np.testing.assert_array_equal(np.stack([first, actions]), np.stack(expected))
         client.close()
-        assert server._accept_thread.is_alive()
+        assert server.connections.accepting
 
 
 def test_a_server_restarted_mid_session(served):
     policy, shape_meta, rb = served
     steps = [step_obs(rb, t) for t in range(3)]
-    old = PolicyServer(policy, shape_meta, port=0, seed=7)
+    old = PolicyServer(policy, shape_meta, ServerConfig(port=0, seed=7))
     host, port = old.start()
     client = PolicyClient(host, port, timeout=30.0)
     old_session = client.hello()["session"]
@@ -149,7 +153,7 @@ def test_a_server_restarted_mid_session(served):
     with pytest.raises(PolicyConnectionError, match=f"cannot connect to {host}:{port}"):
         client.act(steps[2])
     # Back on the same port: the next call connects again, to a new session.
-    with PolicyServer(policy, shape_meta, port=port, seed=7) as new:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=port, seed=7)) as new:
         actions, info = client.act(steps[2])
         assert client.reconnects == 1 and not client.resumed
         assert client.session != old_session and info["history_steps"] == 1
@@ -159,11 +163,10 @@ def test_a_server_restarted_mid_session(served):
         client.close()
 
 
-def test_deadline_settings_are_checked(served):
-    policy, shape_meta, _ = served
+def test_deadline_settings_are_checked():
     for setting in ("handshake_timeout_s", "frame_timeout_s", "auth_timeout_s"):
         with pytest.raises(ValueError, match=f"{setting} must be > 0, found 0"):
-            PolicyServer(policy, shape_meta, **{setting: 0})
+            ServerConfig(**{setting: 0})
     with pytest.raises(ValueError, match="idle_timeout_s must be > 0 or None, found -1"):
-        PolicyServer(policy, shape_meta, idle_timeout_s=-1)
-    assert PolicyServer(policy, shape_meta, idle_timeout_s=None).idle_timeout_s is None
+        ServerConfig(idle_timeout_s=-1)
+    assert ServerConfig(idle_timeout_s=None).idle_timeout_s is None

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 from serve_helpers import episode, step_obs, tiny_served_policy, wait_for
 
-from diffpour.real_world.fault_clients import FUZZ_KINDS, FuzzReport, fuzz_server
-from diffpour.real_world.policy_server import PolicyServer
+from diffpour.real_world.serving.config import ServerConfig
+from diffpour.real_world.serving.fault_clients import FUZZ_KINDS, FuzzReport, fuzz_server
+from diffpour.real_world.serving.server import PolicyServer
 
 FUZZ_FRAMES = 10_000
 FUZZ_THREADS = 2
@@ -57,7 +58,8 @@ def connection_threads() -> list[threading.Thread]:
 
 def wait_until_idle(server: PolicyServer) -> None:
     """Until the server has no connection and every connection thread has ended."""
-    wait_for(lambda: not server._connections and not connection_threads(), timeout_s=60.0)
+    wait_for(lambda: not server.connections.open_connections and not connection_threads(),
+             timeout_s=60.0)
 
 
 def fuzz_beside_a_good_client(address, obs, rb, frames: int, seeds) -> tuple[FuzzReport, list]:
@@ -89,10 +91,11 @@ def test_fuzzed_frames_are_refused_and_the_good_client_is_served_the_same(
 ):
     policy, shape_meta, rb = served
     obs = step_obs(rb, 3)
-    caplog.set_level(logging.ERROR, logger="diffpour.real_world.policy_server")  # 10,000 warnings
+    caplog.set_level(logging.ERROR, logger="diffpour.real_world.serving")  # 10,000 warnings
     crashed = []
     monkeypatch.setattr(threading, "excepthook", crashed.append)
-    with PolicyServer(policy, shape_meta, port=0, seed=7, max_connections=32) as server:
+    config = ServerConfig(port=0, seed=7, max_connections=32)
+    with PolicyServer(policy, shape_meta, config) as server:
         address = server.address
         before = episode(address, rb, 0)
         # The same at a tenth of the scale first: what the allocator and the session store
@@ -111,7 +114,7 @@ def test_fuzzed_frames_are_refused_and_the_good_client_is_served_the_same(
         new_objects = len(gc.get_objects()) - start_objects - len(during)
 
         # Up, serving, and nothing left behind.
-        assert server._accept_thread.is_alive() and not server.stopped
+        assert server.connections.accepting and not server.stopped
         after = episode(address, rb, 0)
         wait_until_idle(server)
         assert len(server.sessions) <= server.sessions.max_sessions

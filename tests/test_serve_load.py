@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from serve_helpers import episode, tiny_served_policy
 
-from diffpour.real_world.fault_clients import BAD_KINDS, bad_client
-from diffpour.real_world.policy_server import PolicyServer
+from diffpour.real_world.serving.config import ServerConfig
+from diffpour.real_world.serving.fault_clients import BAD_KINDS, bad_client
+from diffpour.real_world.serving.server import PolicyServer
 
 SECRET = "load test secret, 16+ bytes"
 BAD_CONNECTIONS = 210  # 30 of each kind
@@ -28,8 +29,8 @@ def served(tmp_path_factory):
 @pytest.mark.parametrize("secret", [None, SECRET], ids=["loopback", "secret"])
 def test_bad_clients_by_the_hundred_leave_good_ones_served(served, secret):
     policy, shape_meta, rb = served
-    with PolicyServer(policy, shape_meta, port=0, seed=7, secret=secret, max_connections=32,
-                      auth_timeout_s=2.0) as server:
+    config = ServerConfig(port=0, seed=7, secret=secret, max_connections=32, auth_timeout_s=2.0)
+    with PolicyServer(policy, shape_meta, config) as server:
         address = server.address
         quiet = [episode(address, rb, 5 * i, secret=secret) for i in range(GOOD_CLIENTS)]
 
@@ -57,9 +58,9 @@ def test_bad_clients_by_the_hundred_leave_good_ones_served(served, secret):
         assert {"random_bytes", "http_request", "huge_prefix", "bad_json"} <= refused
         # Everything the bad clients opened is gone; they never got a session.
         deadline = time.monotonic() + 10
-        while server._connections and time.monotonic() < deadline:
+        while server.connections.open_connections and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert not server._connections
+        assert not server.connections.open_connections
         assert len(server.sessions) == 0  # the good clients said bye
         np.testing.assert_array_equal(np.stack(episode(address, rb, 0, secret=secret)),
                                       np.stack(quiet[0]))

@@ -10,13 +10,14 @@ import torch
 from serve_helpers import CAMERAS, IMAGE_HW, step_obs, tiny_served_policy
 
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
-from diffpour.real_world import wire
-from diffpour.real_world.policy_client import (
+from diffpour.real_world.serving import wire
+from diffpour.real_world.serving.config import ServerConfig
+from diffpour.real_world.serving.policy_client import (
     PolicyClient,
     PolicyConnectionError,
     PolicyServerError,
 )
-from diffpour.real_world.policy_server import PolicyServer
+from diffpour.real_world.serving.server import PolicyServer
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,7 @@ def served(tmp_path_factory):
 @pytest.fixture
 def server(served):
     policy, shape_meta, _ = served
-    with PolicyServer(policy, shape_meta, port=0, control_hz=10.0) as srv:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0, control_hz=10.0)) as srv:
         yield srv
 
 
@@ -112,7 +113,7 @@ def test_actions_equal_a_direct_predict_action_call(server, served):
 def test_server_seed_makes_sessions_reproducible(served):
     policy, shape_meta, rb = served
     obs = step_obs(rb, 2)
-    with PolicyServer(policy, shape_meta, port=0, seed=5) as srv:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0, seed=5)) as srv:
         with client_for(srv) as first, client_for(srv) as second:
             a1, _ = first.act(obs)
             a2, _ = first.act(obs)
@@ -202,7 +203,7 @@ def test_malformed_frames_get_error_replies_and_the_server_stays_up(server, serv
         sock.sendall(wire.PREFIX.pack(wire.MAGIC, 1, 2, 1 << 40) + b"{}")
         reply = recv_reply(sock)
         assert reply.fields["code"] == "frame_too_large" and reply.fields["fatal"]
-        assert f"max_frame_bytes={server.max_frame_bytes}" in reply.fields["message"]
+        assert f"max_frame_bytes={server.config.max_frame_bytes}" in reply.fields["message"]
 
     # Truncated: the peer half-closes mid-frame and still reads the reply.
     with socket.create_connection(address, timeout=10.0) as sock:
@@ -224,7 +225,7 @@ def test_malformed_frames_get_error_replies_and_the_server_stays_up(server, serv
 def test_oversized_request_from_the_client_and_reconnect_resumes_the_session(served):
     policy, shape_meta, rb = served
     steps = [step_obs(rb, t) for t in range(4)]
-    with PolicyServer(policy, shape_meta, port=0, max_frame_bytes=64 * 1024) as srv:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0, max_frame_bytes=64 * 1024)) as srv:
         client = client_for(srv)
         client.hello()
         session = client.session
@@ -274,11 +275,11 @@ def test_two_clients_concurrently_keep_their_own_histories(server, served):
 
 def test_shutdown_closes_connections_and_the_port(served):
     policy, shape_meta, rb = served
-    srv = PolicyServer(policy, shape_meta, port=0).__enter__()
+    srv = PolicyServer(policy, shape_meta, ServerConfig(port=0)).__enter__()
     client = client_for(srv, timeout=5.0)
     client.act(step_obs(rb, 0))
     srv.shutdown()
-    assert srv.stopped and not srv._connections
+    assert srv.stopped and not srv.connections.open_connections
     with pytest.raises(PolicyConnectionError):
         client.act(step_obs(rb, 1))
     with pytest.raises(PolicyConnectionError, match="cannot connect"):
@@ -287,7 +288,7 @@ def test_shutdown_closes_connections_and_the_port(served):
 
 def test_connections_beyond_the_limit_are_refused_with_a_reason(served):
     policy, shape_meta, rb = served
-    with PolicyServer(policy, shape_meta, port=0, max_connections=1) as srv:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0, max_connections=1)) as srv:
         with client_for(srv) as first:
             first.hello()
             with pytest.raises(PolicyServerError, match="max_connections") as info:
@@ -299,7 +300,7 @@ def test_connections_beyond_the_limit_are_refused_with_a_reason(served):
 def test_server_refuses_a_config_that_does_not_fit_the_policy(served):
     policy, shape_meta, _ = served
     with pytest.raises(ValueError, match=r"num_inference_steps must be in \[1, 100\], found 0"):
-        PolicyServer(policy, shape_meta, num_inference_steps=0)
+        PolicyServer(policy, shape_meta, ServerConfig(num_inference_steps=0))
     other = {"obs": {"camera_0": shape_meta["obs"]["camera_0"]}, "action": shape_meta["action"]}
     with pytest.raises(ValueError, match="differ from the policy's"):
         PolicyServer(policy, other)

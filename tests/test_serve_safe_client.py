@@ -7,9 +7,10 @@ from serve_helpers import step_obs, tiny_served_policy
 
 from diffpour.common.action_safety import ActionSafetyFilter
 from diffpour.model.common.normalizer import SingleFieldLinearNormalizer
-from diffpour.real_world.policy_client import PolicyClient
-from diffpour.real_world.policy_server import PolicyServer
-from diffpour.real_world.safe_client import SafePolicyClient
+from diffpour.real_world.serving.config import ServerConfig
+from diffpour.real_world.serving.policy_client import PolicyClient
+from diffpour.real_world.serving.safe_client import SafePolicyClient
+from diffpour.real_world.serving.server import PolicyServer
 
 PERIOD = 0.1  # 10 Hz
 
@@ -22,7 +23,7 @@ def served(tmp_path_factory):
 @pytest.fixture
 def server(served):
     policy, shape_meta, _ = served
-    with PolicyServer(policy, shape_meta, port=0, seed=9, control_hz=10.0) as srv:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0, seed=9, control_hz=10.0)) as srv:
         yield srv
 
 
@@ -101,12 +102,12 @@ def test_the_watchdog_holds_position_and_says_why(server, served):
     assert "14 joint_torque value(s) beyond the training range" in robot.last_hold
 
     # The server does not answer in time (its policy is busy).
-    server._policy_lock.acquire()
+    server.policy_lock.acquire()
     try:
         assert robot.act(obs) == "server_timeout"
         command = robot.command()
     finally:
-        server._policy_lock.release()
+        server.policy_lock.release()
     assert command.held and command.reasons == ("server_timeout",)
     np.testing.assert_array_equal(command.target, here)
 

@@ -8,8 +8,9 @@ import torch
 from serve_helpers import CAMERAS, IMAGE_HW, step_obs, tiny_served_policy, wait_for
 
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
-from diffpour.real_world.policy_client import PolicyClient, PolicyServerError
-from diffpour.real_world.policy_server import PolicyServer
+from diffpour.real_world.serving.config import ServerConfig
+from diffpour.real_world.serving.policy_client import PolicyClient, PolicyServerError
+from diffpour.real_world.serving.server import PolicyServer
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +43,7 @@ def in_thread(results: dict, name: str, call) -> threading.Thread:
 def test_resume_from_another_connection_waits_for_the_request_in_progress(served):
     policy, shape_meta, rb = served
     steps = [step_obs(rb, t) for t in range(4)]
-    with PolicyServer(policy, shape_meta, port=0) as server:
+    with PolicyServer(policy, shape_meta, ServerConfig(port=0)) as server:
         first = PolicyClient(*server.address, timeout=30.0)
         first.hello()
         first.act(steps[0])
@@ -50,7 +51,7 @@ def test_resume_from_another_connection_waits_for_the_request_in_progress(served
         second = PolicyClient(*server.address, timeout=30.0)
         second.session = first.session  # a reconnect that resumes the session
         results = {}
-        server._policy_lock.acquire()  # the next prediction waits: a request in progress
+        server.policy_lock.acquire()  # the next prediction waits: a request in progress
         try:
             in_thread(results, "first", lambda: first.act(steps[1], seed=1))
             wait_for(lambda: session.n_received == 2)  # its observation is in the history
@@ -61,7 +62,7 @@ def test_resume_from_another_connection_waits_for_the_request_in_progress(served
             assert "second" not in results, results.get("second")
             assert session.n_received == 2
         finally:
-            server._policy_lock.release()
+            server.policy_lock.release()
         wait_for(lambda: "first" in results and "second" in results)
         actions, info = results["first"]
         assert info["history_steps"] == 2

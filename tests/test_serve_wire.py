@@ -6,7 +6,7 @@ import socket
 import numpy as np
 import pytest
 
-from diffpour.real_world import wire
+from diffpour.real_world.serving import wire
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""Robot-side client of the policy server (:mod:`diffpour.real_world.policy_server`).
+"""Robot-side client of the policy server (:mod:`diffpour.real_world.serving.server`).
 
     client = PolicyClient("127.0.0.1", 5555, timeout=2.0)
     info = client.hello()                   # the policy's shape_meta, steps, control rate
@@ -24,8 +24,8 @@ With a shared ``secret`` every connection starts with the handshake of :mod:`.fr
 and every frame carries an HMAC tag. The client refuses a server that cannot prove it holds
 the same secret, or that runs without one: actions must come from the policy server only.
 
-:class:`~diffpour.real_world.safe_client.SafePolicyClient` adds the robot side's safety layer
-(action filter, watchdog) on top of this client.
+:class:`~.safe_client.SafePolicyClient` adds the robot side's safety layer (action filter,
+watchdog) on top of this client.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from diffpour.real_world import frame_auth, wire
+from diffpour.real_world.serving import frame_auth, wire
 
 
 class PolicyClientError(RuntimeError):

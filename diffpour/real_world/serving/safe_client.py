@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from diffpour.common.action_safety import ActionSafetyConfig, ActionSafetyFilter
-from diffpour.real_world.policy_client import (
+from diffpour.real_world.serving.policy_client import (
     PolicyClient,
     PolicyConnectionError,
     PolicyServerError,

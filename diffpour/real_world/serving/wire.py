@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from diffpour.real_world.frame_auth import TAG_BYTES, FrameAuth
+from diffpour.real_world.serving.frame_auth import TAG_BYTES, FrameAuth
 
 MAGIC = b"DPSV"
 PROTOCOL_VERSION = 1

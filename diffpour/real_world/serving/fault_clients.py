@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from diffpour.real_world import frame_auth, wire
+from diffpour.real_world.serving import frame_auth, wire
 
 BAD_KINDS = (
     "random_bytes",    # noise: not even the magic

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
@@ -73,7 +74,13 @@ def test_pouring_image_dataset_accepts_the_store(store):
     assert sample["obs"]["joint_torque"].shape == (3, 14)
     assert sample["action"].shape == (8, 16)
     normalizer = ds.get_normalizer()
-    assert normalizer["action"] is not None
+    assert set(normalizer.keys()) == {*SHAPE_META["obs"], "action"}
+    # Every joint target and gripper command moves in a demonstration, so no action
+    # dimension is left flat (scale 1): the recorded actions map onto [-1, 1] end to end.
+    scaled = normalizer["action"].normalize(ds.get_all_actions())
+    ones = torch.ones(16)
+    torch.testing.assert_close(scaled.amin(0), -ones, rtol=0, atol=1e-5)
+    torch.testing.assert_close(scaled.amax(0), ones, rtol=0, atol=1e-5)
 
 
 def test_cli_continues_an_existing_store_in_parallel(store):

@@ -93,6 +93,18 @@ def test_missing_checkpoint_is_named(tmp_path):
         PolicyServer.from_checkpoint(tmp_path / "nope.ckpt")
 
 
+def test_cli_names_a_missing_checkpoint_in_one_line(tmp_path):
+    missing = tmp_path / "nope.ckpt"
+    proc = subprocess.run(
+        [sys.executable, "-m", "diffpour.real_world.serve_policy", f"checkpoint={missing}",
+         "device=cpu", f"hydra.run.dir={tmp_path / 'serve'}"],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 1
+    assert proc.stderr.strip() == f"serve_policy: checkpoint {missing}: no such file"
+    assert "Traceback" not in proc.stdout + proc.stderr
+
+
 def serve_config(path, *overrides):
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
         return compose("serve_policy", overrides=[f"checkpoint={path}", "device=cpu",

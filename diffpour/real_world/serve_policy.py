@@ -16,6 +16,7 @@ import signal
 import hydra
 from omegaconf import DictConfig
 
+from diffpour.common.checkpoint import CheckpointError
 from diffpour.real_world.serving.config import ServePolicyConfig
 from diffpour.real_world.serving.server import PolicyServer
 from diffpour.workspace import config_util  # noqa: F401  (registers the config resolvers)
@@ -35,7 +36,7 @@ def make_server(cfg: DictConfig) -> PolicyServer:
 def main(cfg: DictConfig) -> None:
     try:
         server = make_server(cfg)
-    except ValueError as exc:  # a refused setting: one line naming it, no traceback
+    except (ValueError, CheckpointError) as exc:  # one line naming what was wrong
         raise SystemExit(f"serve_policy: {exc}") from None
     signal.signal(signal.SIGTERM, lambda *_: server.request_stop())
     host, port = server.start()

@@ -32,12 +32,13 @@ def process_env(**extra: str) -> dict[str, str]:
     return env
 
 
-def torchrun(nproc: int, *train_args: str) -> list[str]:
-    """The command line of ``torchrun --nproc_per_node=nproc train.py train_args``."""
+def torchrun(nproc: int, *train_args: str, script: Path = REPO / "train.py") -> list[str]:
+    """The command line of ``torchrun --nproc_per_node=nproc train.py train_args`` (or of
+    another training ``script``)."""
     return [
         sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={nproc}",
         "--nnodes=1", "--master_addr=127.0.0.1", f"--master_port={free_port()}",
-        str(REPO / "train.py"), *train_args,
+        str(script), *train_args,
     ]
 
 

@@ -19,8 +19,10 @@ from launch_helpers import (
     torchrun,
     train_in_process,
 )
+from train_pausing_in_save import PAUSE_ENV
+from train_pausing_in_save import SCRIPT as TRAIN_PAUSING_IN_SAVE
 
-from diffpour.common.checkpoint import PAUSE_ENV, load_checkpoint
+from diffpour.common.checkpoint import load_checkpoint
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import LOG_FILE
 
 COMMON = ["training.num_epochs=2", "training.checkpoint_every=1", "training.lr_warmup_steps=0",
@@ -83,7 +85,8 @@ def test_two_ranks_killed_mid_run_resume_in_one_process(tmp_path, dataset_path):
     launch = tmp_path / "launch"
     launch.mkdir()
     _kill_ranks_in_the_second_save(
-        torchrun(2, *tiny_overrides(dataset_path), *COMMON, "dataloader.batch_size=4"),
+        torchrun(2, *tiny_overrides(dataset_path), *COMMON, "dataloader.batch_size=4",
+                 script=TRAIN_PAUSING_IN_SAVE),
         launch, tmp_path / "paused_in_save",
     )
     run_dirs = [p for p in (launch / "outputs").glob("*/*") if p.is_dir()]

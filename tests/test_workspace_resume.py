@@ -11,8 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 from helpers import REPO, tiny_config
+from train_pausing_in_save import PAUSE_ENV
+from train_pausing_in_save import SCRIPT as TRAIN_PAUSING_IN_SAVE
 
-from diffpour.common.checkpoint import PAUSE_ENV, load_checkpoint
+from diffpour.common.checkpoint import load_checkpoint
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     LOG_FILE,
     TrainDiffusionUnetHybridWorkspace,
@@ -92,7 +94,7 @@ def test_training_time_budget_stops_the_run_and_snapshots_mark_the_minutes(
 
 def _start_training(dataset_path, run_dir, env):
     cmd = [
-        sys.executable, "train.py", "task=kuka_pouring", "+experiment=tiny",
+        sys.executable, str(TRAIN_PAUSING_IN_SAVE), "task=kuka_pouring", "+experiment=tiny",
         f"task.dataset_path={dataset_path}",
         f"hydra.run.dir={run_dir}", "logging.mode=disabled", "training.num_epochs=3",
     ]

@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 import os
 import shutil
-import signal
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -30,12 +29,7 @@ from diffpour.common.atomic_write import TMP_SUFFIX, atomic_open, fsync_dir, tmp
 FORMAT_NAME = "diffpour-checkpoint"
 FORMAT_VERSION = 1
 
-# Fault injection for crash tests: "<marker path>:<n>" makes the n-th save of this process
-# create the marker file and stop (SIGSTOP) after part of the temporary file is written.
-PAUSE_ENV = "DIFFPOUR_CHECKPOINT_PAUSE"
-
 _PLAIN_SCALARS = (bool, int, float, str, bytes, type(None))
-_save_count = 0
 
 
 class CheckpointError(RuntimeError):
@@ -71,39 +65,6 @@ def check_plain(obj: Any, where: str = "state") -> None:
     )
 
 
-class _PausingWriter:
-    """File wrapper that honours the fault-injection hook once part of the file is written."""
-
-    def __init__(self, file, marker: Path | None):
-        self._file = file
-        self._marker = marker
-
-    def write(self, data) -> int:
-        written = self._file.write(data)
-        if self._marker is not None:
-            self._file.flush()
-            self._marker.write_text(str(os.getpid()))
-            self._marker = None
-            # The crash test kills the stopped process; SIGCONT would let the save finish.
-            os.kill(os.getpid(), signal.SIGSTOP)
-        return written
-
-    def flush(self) -> None:
-        self._file.flush()
-
-
-def _pause_marker_for_this_save() -> Path | None:
-    global _save_count
-    _save_count += 1
-    spec = os.environ.get(PAUSE_ENV)
-    if not spec:
-        return None
-    marker, _, nth = spec.rpartition(":")
-    if not marker or not nth.isdigit():
-        raise ValueError(f"{PAUSE_ENV}={spec!r}: expected '<marker path>:<n-th save>'")
-    return Path(marker) if int(nth) == _save_count else None
-
-
 def save_checkpoint(
     path: str | os.PathLike,
     config_yaml: str,
@@ -120,9 +81,8 @@ def save_checkpoint(
         "config_source_yaml": config_source_yaml,
         "state": state,
     }
-    marker = _pause_marker_for_this_save()
     with atomic_open(path, "wb") as f:
-        torch.save(payload, _PausingWriter(f, marker))
+        torch.save(payload, f)
     return path
 
 

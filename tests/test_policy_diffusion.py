@@ -70,6 +70,40 @@ def test_same_generator_seed_gives_identical_samples(kind):
     assert not torch.allclose(first, other)
 
 
+def golden_chunk() -> torch.Tensor:
+    """``action[:, ::2, ::4]`` of the seeded policy's DDIM sample, 10 steps, on the seeded
+    observation and noise generator: normalization, encoder, UNet, scheduler, unnormalization
+    and the executed slice together."""
+    policy = make_policy(scheduler("ddim"))
+    out = policy.predict_action(random_obs(), generator=seeded(0), num_inference_steps=10)
+    return out["action"][:, ::2, ::4]
+
+
+# golden_chunk() on torch 2.13.0 (CPU) and diffusers of constraints.txt, rounded to 1e-5.
+# After a change meant to alter the samples (or an upgrade that redraws the initial weights),
+# regenerate it with
+#   .venv/bin/python -c "import sys; sys.path.insert(0, 'tests'); import test_policy_diffusion
+#   as t; print(t.golden_chunk().double().numpy().round(5).tolist())"
+# and say in the commit why the values changed.
+GOLDEN_CHUNK = [
+    [[-2.31368, 2.20474, 1.77993, 1.97726],
+     [-2.23832, -2.2038, -2.13163, -1.64842],
+     [2.16901, -1.64054, 1.8778, 1.49688]],
+    [[1.93269, 2.25657, 1.94016, 1.81885],
+     [-0.78759, 0.6297, 1.96112, 1.82499],
+     [-2.16844, -1.73156, 1.27392, -1.44726]],
+]
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_predict_action_gives_the_golden_chunk(threads):
+    # One and two threads split the float32 sums differently (up to ~5e-6 apart here): the
+    # tolerance allows that and the rounding, while any change to the sampling path moves
+    # the values by far more.
+    torch.set_num_threads(threads)  # one_torch_thread restores the setting
+    torch.testing.assert_close(golden_chunk(), torch.tensor(GOLDEN_CHUNK), rtol=0, atol=1e-4)
+
+
 def test_extra_observation_steps_use_the_latest_ones():
     policy = make_policy()
     long_obs = random_obs(steps=5)

@@ -1,4 +1,5 @@
-# `make quickstart` runs the main job, `make test` the test suite. Both set up .venv first:
+# `make quickstart` runs the main job, `make test` the test suite (`make test-fast`: the tests
+# not marked slow). They set up .venv first:
 # torch (the CPU wheel where there is no CUDA GPU), then diffpour in editable mode.
 
 PYTHON3 ?= python3
@@ -8,7 +9,7 @@ STAMP := $(VENV)/.diffpour-installed
 # The tested version of every dependency; see constraints.txt.
 PIP_INSTALL := $(PY) -m pip install -c constraints.txt
 
-.PHONY: venv test quickstart lock
+.PHONY: venv test test-fast quickstart lock
 
 venv: $(STAMP)
 
@@ -34,6 +35,11 @@ lock:
 
 test: $(STAMP)
 	$(PY) -m pytest
+
+# The loop while editing: the suite less its `slow` tests (trainings, sweeps, simulated
+# demonstrations, the notebook), which `make test` and CI still run.
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not slow"
 
 # Collects the simulated demonstrations on first use, trains, evaluates in the simulator.
 quickstart: $(STAMP)

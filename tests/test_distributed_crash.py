@@ -25,6 +25,8 @@ from train_pausing_in_save import SCRIPT as TRAIN_PAUSING_IN_SAVE
 from diffpour.common.checkpoint import load_checkpoint
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import LOG_FILE
 
+pytestmark = pytest.mark.slow  # trainings in this process and under torchrun
+
 COMMON = ["training.num_epochs=2", "training.checkpoint_every=1", "training.lr_warmup_steps=0",
           "optimizer.lr=1e-3"]
 

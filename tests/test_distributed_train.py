@@ -11,6 +11,8 @@ from launch_helpers import assert_trained_alike, run, tiny_overrides, torchrun, 
 from diffpour.common.checkpoint import load_checkpoint
 from diffpour.workspace.train_diffusion_unet_hybrid_workspace import LOG_FILE
 
+pytestmark = pytest.mark.slow  # trainings in this process and under torchrun
+
 # 3 batches an epoch in accumulation groups of 2 (the second group has one batch), so the
 # ranks also keep a micro-batch's gradients local (DDP no_sync) until the step.
 COMMON = ["training.num_epochs=2", "training.gradient_accumulate_every=2",

@@ -36,6 +36,8 @@ from diffpour.workspace.train_diffusion_unet_hybrid_workspace import (
     TrainDiffusionUnetHybridWorkspace,
 )
 
+pytestmark = pytest.mark.slow  # a simulated demonstration (minutes) and rollouts
+
 SIZE = (48, 64)  # the tiny preset's camera size, so the demonstration also trains a checkpoint
 FEW_GRAINS = {"n_grains": (30, 40)}
 # What the task config's runner uses (terminate_on_failure) on the demonstration's scene.

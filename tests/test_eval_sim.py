@@ -13,6 +13,8 @@ from helpers import run_script
 
 from diffpour.sim.subtasks import FAILURES
 
+pytestmark = pytest.mark.slow  # trains a sweep, then rolls it out in the simulator
+
 VARIANTS = ("single_view", "multi_view", "multi_view_torque")
 SIM_EVAL = ["task=sim_pouring", "task.image_shape=[3,48,64]", "task.eval_runner.max_steps=24",
             "task.eval_runner.n_videos=2"]

@@ -65,6 +65,7 @@ def test_notebook_is_stored_without_outputs():
     assert all(c.outputs == [] and c.execution_count is None for c in code)
 
 
+@pytest.mark.slow
 def test_notebook_runs_and_draws_its_figures(demo_dataset, tmp_path, monkeypatch,
                                              kernel_of_this_python):
     dataset, made_by = demo_dataset
@@ -94,6 +95,7 @@ def simulated(demo_dataset):
     return ReplayBuffer.open(path, mode="r")
 
 
+@pytest.mark.slow
 def test_true_held_mass_of_a_simulated_demonstration(demo_dataset):
     rb = simulated(demo_dataset)
     episode = rb.get_episode(0)
@@ -112,6 +114,7 @@ def test_true_held_mass_of_a_simulated_demonstration(demo_dataset):
     assert held[np.flatnonzero(held)[-1]] < held[lifted]  # the pour emptied it
 
 
+@pytest.mark.slow
 def test_filled_container_shows_in_the_residual_torque(demo_dataset):
     """Where the simulated left arm holds the filled source still, the residual of its
     recorded torque gives the container + grain mass."""
@@ -137,6 +140,7 @@ def test_filled_container_shows_in_the_residual_torque(demo_dataset):
     np.testing.assert_allclose(np.median(estimate[still]), np.median(held[still]), rtol=0.1)
 
 
+@pytest.mark.slow
 def test_segmentation_and_payload_scores_on_a_simulated_demonstration(demo_dataset):
     rb = simulated(demo_dataset)
     cfg = SegmentationConfig.from_mapping(OmegaConf.to_container(CONF.segmentation))

@@ -187,6 +187,7 @@ def test_cli_writes_events_and_plots(tmp_path):
     assert stats["n_found"] == 3 and stats["median_s"] < 0.25
 
 
+@pytest.mark.slow
 def test_cli_entry_point_runs_through_hydra(tmp_path):
     dataset = tmp_path / "demo.zarr"
     write_dataset(dataset, n_episodes=1)

@@ -5,6 +5,8 @@ from launch_helpers import evaluate_sweep, read_log, run, tiny_overrides, train_
 
 from diffpour.analysis.ablation_report import find_sweep_runs
 
+pytestmark = pytest.mark.slow  # a sweep of trainings
+
 
 @pytest.fixture(scope="module")
 def dataset_path(synthetic_store):

@@ -34,6 +34,7 @@ def test_slurm_launcher_takes_partition_gpus_time_and_memory_from_the_config(tmp
     assert params["submitit_folder"] == f"{tmp_path}/.submitit/%j"
 
 
+@pytest.mark.slow
 def test_submitit_local_sweep_job_trains_on_two_ranks(tmp_path, dataset_path):
     sweep_dir = tmp_path / "sweep"
     job = [*tiny_overrides(dataset_path), "obs=single_view", "training.num_epochs=1"]

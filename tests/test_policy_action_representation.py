@@ -126,6 +126,7 @@ def test_policy_returns_current_joints_when_it_predicts_zero_offset():
         torch.testing.assert_close(out["action"], expected[:, 2:8])
 
 
+@pytest.mark.slow
 def test_policy_overfits_relative_targets_and_returns_absolute_ones(overfit):
     policy = make_policy("relative")
     g = seeded(1)
@@ -147,6 +148,7 @@ def test_policy_overfits_relative_targets_and_returns_absolute_ones(overfit):
     assert error < 0.1 * (action - action.mean(0)).abs().mean(), error
 
 
+@pytest.mark.slow
 def test_train_py_records_relative_and_eval_and_serving_load_it(store, tmp_path):
     run_dir = tmp_path / "run"
     run_script("train.py", "+experiment=tiny", "action_representation=relative",

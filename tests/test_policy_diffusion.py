@@ -206,6 +206,7 @@ def test_loss_trains_encoder_and_unet_and_honours_the_mask(prediction_type):
         policy.compute_loss({**batch, "loss_mask": torch.ones(3, 7)})
 
 
+@pytest.mark.slow
 def test_policy_overfits_a_few_fixed_windows(overfit):
     # Low-dim observations and sample prediction keep this within a few CPU seconds; the
     # image path and the other prediction types are covered by the tests above.

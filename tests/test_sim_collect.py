@@ -39,6 +39,7 @@ def store(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_store_has_the_dataset_schema(store):
     rb = ReplayBuffer.open(store)
     assert rb.n_episodes == 1
@@ -67,6 +68,7 @@ def test_store_has_the_dataset_schema(store):
     assert rb.attrs["source_container_mass"] > 0 and rb.attrs["phase_names"][0] == "RIGHT_REACH"
 
 
+@pytest.mark.slow
 def test_pouring_image_dataset_accepts_the_store(store):
     ds = PouringImageDataset(store, SHAPE_META, horizon=8, n_obs_steps=3, n_action_steps=6)
     sample = ds[len(ds) // 2]
@@ -83,6 +85,7 @@ def test_pouring_image_dataset_accepts_the_store(store):
     torch.testing.assert_close(scaled.amax(0), ones, rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_cli_continues_an_existing_store_in_parallel(store):
     cmd = [
         sys.executable, "-m", "diffpour.sim.collect", "n_episodes=2", f"output={store}",
@@ -102,6 +105,7 @@ def test_cli_continues_an_existing_store_in_parallel(store):
     assert again["added"] == 0 and again["episodes"] == 2
 
 
+@pytest.mark.slow
 def test_task_dataset_uses_an_existing_store_without_collecting(store):
     before = ReplayBuffer.open(store).n_episodes
     ds = make_sim_pouring_dataset(store, SHAPE_META, n_demonstrations=1, horizon=8,
@@ -110,6 +114,7 @@ def test_task_dataset_uses_an_existing_store_without_collecting(store):
     assert len(ds) > 0 and ds[0]["action"].shape == (8, 16)
 
 
+@pytest.mark.slow
 def test_collection_refuses_to_mix_simulator_versions(store, tmp_path):
     import shutil
 
@@ -133,6 +138,7 @@ def test_collection_refuses_to_append_to_a_store_it_did_not_collect(tmp_path):
     assert ReplayBuffer.open(recorded).n_episodes == 2  # nothing was added
 
 
+@pytest.mark.slow
 def test_frames_are_rendered_for_camera_policies_and_for_stores_that_hold_them(store, tmp_path):
     from diffpour.sim.dataset import _needs_frames
 

@@ -16,6 +16,8 @@ import diffpour.sim  # noqa: F401  (selects headless rendering before mujoco loa
 from diffpour.sim.expert import SPEED_FRACTION, Phase, run_expert_episode
 from diffpour.sim.pouring_env import JOINT_SPEED_LIMITS, PouringEnv
 
+pytestmark = pytest.mark.slow  # simulated demonstrations: about a minute, the seed sweep minutes
+
 DEMO_SEEDS = (1, 2, 3)  # the first that succeeds is inspected
 RATE_SEEDS = (4, 5, 6)
 

@@ -56,6 +56,7 @@ def _run_dir(sweep_dir, variant):
     return matches[0]
 
 
+@pytest.mark.slow
 def test_sweep_trains_checkpoints_and_resumes_every_variant(sweep):
     sweep_dir, first, resumed_out = sweep
     assert resumed_out.count("Resuming from") == len(VARIANTS)
@@ -88,6 +89,7 @@ def test_sweep_trains_checkpoints_and_resumes_every_variant(sweep):
         assert list((run_dir / "wandb").glob("offline-run-*")), "wandb offline files"
 
 
+@pytest.mark.slow
 def test_eval_py_reports_per_dimension_action_error(sweep, tmp_path):
     run_dir = _run_dir(sweep[0], "multi_view_torque")
     out_dir = tmp_path / "eval"
@@ -104,6 +106,7 @@ def test_eval_py_reports_per_dimension_action_error(sweep, tmp_path):
     assert list(detail["action_mse_per_dim"]) == KUKA_ACTION_NAMES
 
 
+@pytest.mark.slow
 def test_eval_uses_the_checkpoints_own_config_and_weights(sweep, tmp_path, one_torch_thread):
     checkpoint = _run_dir(sweep[0], "single_view") / "checkpoints" / "latest.ckpt"
     logs = {}
@@ -118,6 +121,7 @@ def test_eval_uses_the_checkpoints_own_config_and_weights(sweep, tmp_path, one_t
     assert logs["true"]["metrics"] != logs["false"]["metrics"], "EMA and raw weights differ"
 
 
+@pytest.mark.slow
 def test_eval_refuses_overrides_the_checkpoint_does_not_fit(sweep, tmp_path, one_torch_thread):
     checkpoint = _run_dir(sweep[0], "multi_view") / "checkpoints" / "latest.ckpt"
     base = [f"checkpoint={checkpoint}", f"output_dir={tmp_path}"]

@@ -52,6 +52,7 @@ def _losses(output_dir):
     return [(r["global_step"], r["train_loss"]) for r in map(json.loads, lines)]
 
 
+@pytest.mark.slow
 def test_split_run_ends_where_the_straight_run_ends(tmp_path, dataset_path, deterministic):
     straight = _train(dataset_path, tmp_path / "straight")
 
@@ -102,6 +103,7 @@ def _start_training(dataset_path, run_dir, env):
                             stderr=subprocess.STDOUT, text=True)
 
 
+@pytest.mark.slow
 def test_sigkill_during_a_checkpoint_write_resumes_from_the_last_complete_one(
     tmp_path, dataset_path
 ):

@@ -195,6 +195,7 @@ def test_max_header_bytes_is_the_server_limit(checkpoint):
     assert "exceeds the limit of 256 bytes" in reply.fields["message"]
 
 
+@pytest.mark.slow
 def test_cli_serves_on_an_ephemeral_port_and_stops_on_sigint(checkpoint, tmp_path):
     path, rb = checkpoint
     env = dict(os.environ, HYDRA_FULL_ERROR="1", DIFFPOUR_POLICY_SECRET=SECRET)

@@ -85,6 +85,7 @@ def fuzz_beside_a_good_client(address, obs, rb, frames: int, seeds) -> tuple[Fuz
     return FuzzReport.merged(reports), episodes
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not STATUS.exists(), reason="reads memory from Linux /proc")
 def test_fuzzed_frames_are_refused_and_the_good_client_is_served_the_same(
     served, caplog, monkeypatch, one_torch_thread

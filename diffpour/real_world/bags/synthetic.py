@@ -214,35 +214,27 @@ def write_synthetic_bag(
         return (stamp - start_ns) / 1e9
 
     names = LEFT_JOINT_NAMES + RIGHT_JOINT_NAMES
-    if lbr_namespaces:
+    if lbr_namespaces or per_arm_joint_states:
+        # One JointState topic per arm: under the lbr stack's namespaces both arms use the
+        # same joint names (and publish their own state), otherwise each arm its own names.
         for side, columns in (("left", slice(0, 7)), ("right", slice(7, 14))):
+            prefix = f"/{side}/lbr" if lbr_namespaces else f"/{side}"
+            arm_names = LBR_JOINT_NAMES if lbr_namespaces else names[columns]
             schedule(
-                f"/{side}/lbr/joint_states",
+                f"{prefix}/joint_states",
                 joint_rate_hz,
                 0.0015,
-                lambda s, i, c=columns: joint_state(
-                    s, LBR_JOINT_NAMES, joint_positions(seconds(s))[c], joint_efforts(seconds(s))[c]
+                lambda s, i, c=columns, n=arm_names: joint_state(
+                    s, n, joint_positions(seconds(s))[c], joint_efforts(seconds(s))[c]
                 ),
             )
-            schedule(
-                f"/{side}/lbr/state",
-                joint_rate_hz,
-                0.0015,
-                lambda s, i, c=columns: _lbr_state(types, s, seconds(s), c),
-            )
-    elif per_arm_joint_states:
-        for side, columns in (("left", slice(0, 7)), ("right", slice(7, 14))):
-            schedule(
-                f"/{side}/joint_states",
-                joint_rate_hz,
-                0.0015,
-                lambda s, i, c=columns: joint_state(
-                    s,
-                    names[c],
-                    joint_positions(seconds(s))[c],
-                    joint_efforts(seconds(s))[c],
-                ),
-            )
+            if lbr_namespaces:
+                schedule(
+                    f"{prefix}/state",
+                    joint_rate_hz,
+                    0.0015,
+                    lambda s, i, c=columns: _lbr_state(types, s, seconds(s), c),
+                )
     else:
         schedule(
             "/lbr/joint_states",

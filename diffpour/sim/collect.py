@@ -30,7 +30,7 @@ from diffpour.common.replay_buffer import ReplayBuffer
 ATTRS_KEY = "sim_collection"
 # Raised whenever a change to the simulator or the expert changes the demonstrations, so a
 # store never mixes episodes of two versions.
-SIM_VERSION = 3
+SIM_VERSION = 4
 STEP_KEYS_INT = (
     "phase", "grains_source", "grains_target", "grains_spilled", "grains_flight"
 )

@@ -69,6 +69,8 @@ class ExpertParams:
     settle_wait: float  # [s] to wait once the source is empty
     max_stream: int  # grains in the air above which the tilt pauses
     left_approach_pitch: float  # [rad] the left hand's tilt while it comes down from above
+    max_outflow: int  # grains leaving the source in one control step above which the tilt
+    # eases back: a pile that slides out at once overflows the target
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> ExpertParams:
@@ -97,6 +99,7 @@ class ExpertParams:
             max_stream=int(rng.integers(3, 7)),
             # Drawn last, so that every other style parameter of a seed is unchanged.
             left_approach_pitch=math.radians(rng.uniform(45.0, 60.0)),
+            max_outflow=int(rng.integers(2, 5)),
         )
 
 
@@ -376,8 +379,13 @@ class ScriptedExpert:
             yield
         rate = (p.pour_angle - onset) / (0.7 * p.pour_time)
         angle = onset
+        in_source = self.env.info()["grains"]["source"]
         while angle < p.pour_angle:
-            if self.env.info()["grains"]["flight"] <= p.max_stream:
+            grains = self.env.info()["grains"]
+            outflow, in_source = in_source - grains["source"], grains["source"]
+            if outflow > p.max_outflow:
+                angle = max(onset, angle - rate * self.dt)
+            elif grains["flight"] <= p.max_stream:
                 angle = min(p.pour_angle, angle + rate * self.dt)
             self._goto_pose("left", *pour_pose(angle))
             yield

@@ -14,13 +14,11 @@ import hydra
 from omegaconf import DictConfig
 
 from diffpour.common import distributed
-from diffpour.common.config import apply_obs_variant
 from diffpour.workspace import config_util, launchers  # noqa: F401  (config_util: resolvers)
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train_diffusion_unet_hybrid")
 def main(cfg: DictConfig) -> None:
-    apply_obs_variant(cfg)
     workspace_cls = hydra.utils.get_class(cfg._target_)
     workspace = workspace_cls(cfg)
     workspace.run()

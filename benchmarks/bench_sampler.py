@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from diffpour.common.checkpoint import load_checkpoint  # noqa: E402
-from diffpour.common.config import apply_obs_variant, instantiate  # noqa: E402
+from diffpour.common.config import instantiate  # noqa: E402
 from diffpour.env_runner.offline_eval import OfflineActionErrorRunner  # noqa: E402
 from diffpour.policy.loading import config_from_checkpoint, load_policy  # noqa: E402
 
@@ -65,7 +65,6 @@ def main() -> None:
 
     checkpoint = load_checkpoint(args.checkpoint)
     cfg = config_from_checkpoint(checkpoint)
-    apply_obs_variant(cfg)
     policy = load_policy(checkpoint, cfg, use_ema=True, source=args.checkpoint)
     prediction_type = policy.noise_scheduler.config.prediction_type
     dataset = instantiate(cfg.task.dataset)

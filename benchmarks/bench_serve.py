@@ -55,7 +55,6 @@ import tqdm
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from diffpour.common.config import apply_obs_variant
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
 from diffpour.policy.loading import build_policy
 from diffpour.real_world.serving import frame_auth, wire
@@ -86,7 +85,6 @@ def make_policy(args) -> tuple[torch.nn.Module, dict]:
         ]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("train_diffusion_unet_hybrid", overrides=overrides)
-    apply_obs_variant(cfg)
     torch.manual_seed(0)
     policy = build_policy(cfg)
     # A normaliser as fitted on data: joint ranges and torques of the right magnitude.

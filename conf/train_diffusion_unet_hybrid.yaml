@@ -14,9 +14,10 @@ _target_: diffpour.workspace.train_diffusion_unet_hybrid_workspace.TrainDiffusio
 task_name: ${task.name}
 exp_name: default
 
-# The task lists every key it provides; the obs variant picks some of them. train.py and
-# eval.py fill this in as task.shape_meta restricted to obs.keys (diffpour.common.config.apply_obs_variant).
-shape_meta: ???
+# The task lists every key it provides; the obs variant picks some of them: task.shape_meta
+# restricted to obs.keys (diffpour.common.config.obs_shape_meta; python train.py --cfg job
+# --resolve prints it).
+shape_meta: ${obs_shape_meta:${task},${obs}}
 
 horizon: 8
 n_obs_steps: 3

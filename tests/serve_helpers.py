@@ -9,7 +9,6 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from diffpour.common.config import apply_obs_variant
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
@@ -36,7 +35,6 @@ def tiny_served_policy(root: Path):
                 "task.dataset.val_ratio=0.0", "policy.num_inference_steps=4",
             ],
         )
-    apply_obs_variant(cfg)
     torch.manual_seed(0)
     policy = build_policy(cfg)
     dataset = PouringImageDataset(

@@ -21,7 +21,7 @@ from helpers import TRAIN_CONFIG, compose_config
 
 from diffpour.analysis.subtask_report import SUBTASKS
 from diffpour.common.checkpoint import load_checkpoint
-from diffpour.common.config import apply_obs_variant, instantiate
+from diffpour.common.config import instantiate
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.env_runner.sim_pouring_runner import SimPouringRunner, make_pouring_env
@@ -342,7 +342,6 @@ def test_eval_rolls_out_ema_weights_with_the_checkpoint_normalizer_and_centre_cr
     assert any(not torch.equal(ema[k], raw[k]) for k in ema), "EMA and raw weights differ"
     # The normalizer is the one fitted on the training data, stored with the weights.
     cfg = config_from_checkpoint(checkpoint, resolved=True)
-    apply_obs_variant(cfg)
     fitted = instantiate(cfg.task.dataset).get_normalizer().state_dict()
     assert fitted and all(torch.equal(state[f"normalizer.{k}"].cpu(), v)
                           for k, v in fitted.items())

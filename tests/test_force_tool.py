@@ -8,7 +8,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
-from diffpour.common.config import apply_obs_variant, instantiate
+from diffpour.common.config import instantiate
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.force.gravity import default_model, residual_torque, tool_model
@@ -70,10 +70,8 @@ def test_kuka_pouring_dataset_uses_the_tasks_tool(store):
                  "task.dataset.val_ratio=0",
                  "task.tool.left=null", f"task.tool.right={{mass: {LAB_TOOL['mass']}}}"]
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        cfg = apply_obs_variant(compose("train_diffusion_unet_hybrid", overrides=overrides))
-        default_cfg = apply_obs_variant(
-            compose("train_diffusion_unet_hybrid", overrides=overrides[:6])
-        )
+        cfg = compose("train_diffusion_unet_hybrid", overrides=overrides)
+        default_cfg = compose("train_diffusion_unet_hybrid", overrides=overrides[:6])
     dataset = instantiate(cfg.task.dataset)
     rb = ReplayBuffer.open(store)
     state, torque = rb["robot_state"][:], rb["joint_torque"][:]

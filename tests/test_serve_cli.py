@@ -15,7 +15,6 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from diffpour.common.checkpoint import CheckpointError, load_checkpoint
-from diffpour.common.config import apply_obs_variant
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset, frames_to_tensor
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
@@ -48,7 +47,6 @@ def checkpoint(tmp_path_factory):
                        f"task.dataset_path={store}",
                        "task.dataset.val_ratio=0.0", "policy.num_inference_steps=3"],
         )
-    apply_obs_variant(cfg)
     workspace = TrainDiffusionUnetHybridWorkspace(cfg, output_dir=root / "run")
     dataset = PouringImageDataset(store, cfg.shape_meta, horizon=cfg.horizon,
                                   n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps)

@@ -157,3 +157,11 @@ def test_unknown_variant_lists_the_available_ones():
     assert "Could not find 'obs/stereo_view'" in out
     for variant in VARIANTS:
         assert f"\t{variant}\n" in out
+
+
+def test_cfg_job_prints_the_variants_shape_meta():
+    proc = run_script("train.py", "obs=single_view", "--cfg", "job", "--resolve")
+    assert "shape_meta:\n  obs:\n    camera_0:\n" in proc.stdout
+    assert "\n    robot_state:\n      shape:\n      - 16\n" in proc.stdout
+    top_level = proc.stdout.split("\nshape_meta:\n", 1)[1].split("\nhorizon:", 1)[0]
+    assert "camera_1" not in top_level and "joint_torque" not in top_level

@@ -1,4 +1,5 @@
-"""Config values as plain Python containers, the obs variant's shape_meta, instantiation."""
+"""Config values as plain Python containers, the obs variant's shape_meta (a resolver),
+instantiation."""
 
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -20,9 +21,10 @@ def to_plain(obj: Any) -> Any:
 def select_shape_meta(task_shape_meta: Mapping, obs_keys: Sequence[str]) -> dict:
     """The task's shape_meta restricted to the observation keys of an obs variant.
 
-    This is the only place where a variant meets a task: :func:`apply_obs_variant` stores
-    the result as the config's top-level ``shape_meta``, which the dataset, the policy and
-    the env runner receive (``${shape_meta}`` in the configs).
+    This is the only place where a variant meets a task: the training config's top-level
+    ``shape_meta`` is computed by it (the ``obs_shape_meta`` resolver, see
+    :data:`SHAPE_META`), and the dataset, the policy and the env runner receive that
+    (``${shape_meta}`` in the configs).
     """
     task_shape_meta = to_plain(task_shape_meta)
     obs_keys = list(to_plain(obs_keys))
@@ -45,21 +47,40 @@ def select_shape_meta(task_shape_meta: Mapping, obs_keys: Sequence[str]) -> dict
     }
 
 
-def apply_obs_variant(cfg: DictConfig) -> DictConfig:
-    """Set ``cfg.shape_meta`` to the task's shape_meta restricted to ``cfg.obs.keys``.
-
-    Fails, naming task and variant, when the variant asks for a key the task lacks.
-    Idempotent; call it again after changing ``task`` or ``obs``.
-    """
+def obs_shape_meta(task: DictConfig, obs: DictConfig) -> DictConfig:
+    """``${obs_shape_meta:${task},${obs}}``: :func:`select_shape_meta` of a task and an obs
+    variant, failing with both names when they do not fit."""
     try:
-        shape_meta = select_shape_meta(cfg.task.shape_meta, cfg.obs["keys"])
+        # A DictConfig, as a shape_meta written into the config would be (OmegaConf hands a
+        # resolver's plain dict back as it is).
+        return OmegaConf.create(select_shape_meta(task.shape_meta, obs["keys"]))
     except ValueError as exc:
         raise ValueError(
-            f"obs variant '{cfg.obs.get('name', '?')}' does not fit task "
-            f"'{cfg.task.get('name', '?')}': {exc}"
+            f"obs variant '{obs.get('name', '?')}' does not fit task "
+            f"'{task.get('name', '?')}': {exc}"
         ) from None
+
+
+# The training config's shape_meta (conf/train_diffusion_unet_hybrid.yaml): an interpolation,
+# so that it follows any change of task or obs, eval.py's overrides included.
+SHAPE_META = "${obs_shape_meta:${task},${obs}}"
+
+
+def register_resolvers() -> None:
+    """Make ``${obs_shape_meta:...}`` available to OmegaConf (idempotent; done on import)."""
+    OmegaConf.register_new_resolver("obs_shape_meta", obs_shape_meta, replace=True)
+
+
+def apply_obs_variant(cfg: DictConfig) -> DictConfig:
+    """Make ``cfg.shape_meta`` the :data:`SHAPE_META` interpolation, checking that it resolves.
+
+    Configs composed from conf/ have it already; configs stored before it was an
+    interpolation (checkpoints' included) hold a materialised copy, which would not follow
+    a change of task or obs. Fails, naming task and variant, when they do not fit.
+    """
+    obs_shape_meta(cfg.task, cfg.obs)  # the ValueError itself, not OmegaConf's wrapper of it
     with open_dict(cfg):
-        cfg.shape_meta = shape_meta
+        cfg.shape_meta = SHAPE_META
     return cfg
 
 
@@ -75,3 +96,6 @@ def instantiate(node: DictConfig, **kwargs: Any) -> Any:
         if exc.__cause__ is None:
             raise
         raise exc.__cause__ from None
+
+
+register_resolvers()

@@ -15,15 +15,18 @@ from diffpour.common.config import apply_obs_variant, instantiate
 
 def config_from_checkpoint(checkpoint: Checkpoint, resolved: bool = False) -> DictConfig:
     """The run config stored in a checkpoint, with its interpolations unless ``resolved``."""
-    if resolved or checkpoint.config_source_yaml is None:
+    if resolved:
         return OmegaConf.create(checkpoint.config_yaml)
-    return OmegaConf.create(checkpoint.config_source_yaml)
+    cfg = OmegaConf.create(checkpoint.config_source_yaml or checkpoint.config_yaml)
+    # Checkpoints saved before shape_meta was an interpolation hold its value: derive it
+    # again (the same value), so that it follows an eval override of task or obs.
+    if "shape_meta" in cfg and not OmegaConf.is_interpolation(cfg, "shape_meta"):
+        apply_obs_variant(cfg)
+    return cfg
 
 
 def build_policy(cfg: DictConfig) -> torch.nn.Module:
-    """The untrained policy ``cfg.policy`` describes, for the obs variant ``cfg.obs``
-    (sets ``cfg.shape_meta``)."""
-    apply_obs_variant(cfg)
+    """The untrained policy ``cfg.policy`` describes, for the obs variant ``cfg.obs``."""
     return instantiate(cfg.policy)
 
 

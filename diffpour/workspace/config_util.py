@@ -13,7 +13,10 @@ from typing import Any
 import torch
 from omegaconf import OmegaConf
 
-from diffpour.common import distributed
+from diffpour.common import config, distributed
+
+# The configs of the entry points (train.py, eval.py, python -m ...), beside the package.
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
 
 def checkpoint_run_dir(checkpoint: Any) -> str:
@@ -37,6 +40,7 @@ def eval_base_dir(checkpoint: Any, sweep_dir: Any) -> str:
 
 def register_resolvers() -> None:
     """Make the resolvers of the configs available to OmegaConf (idempotent)."""
+    config.register_resolvers()  # ${obs_shape_meta:...}, also registered by its own import
     OmegaConf.register_new_resolver("checkpoint_run_dir", checkpoint_run_dir, replace=True)
     OmegaConf.register_new_resolver("eval_base_dir", eval_base_dir, replace=True)
     # Like Hydra's ${now:...}, but one time for all ranks of a multi-process run, so that

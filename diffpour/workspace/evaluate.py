@@ -11,7 +11,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from hydra import initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
 from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from diffpour.analysis.ablation_report import (
@@ -21,49 +24,78 @@ from diffpour.analysis.ablation_report import (
 )
 from diffpour.common.atomic_write import atomic_write_json
 from diffpour.common.checkpoint import load_checkpoint
-from diffpour.common.config import apply_obs_variant, instantiate
+from diffpour.common.config import instantiate
 from diffpour.policy.loading import config_from_checkpoint, load_policy
-from diffpour.workspace.config_util import resolve_device
+from diffpour.workspace.config_util import CONF_DIR, resolve_device
 
 EVAL_LOG = "eval_log.json"
 EVAL_CONFIG = "eval_config.yaml"
 # Keys of conf/eval.yaml itself; every other override changes the checkpoint's config.
 EVAL_KEYS = frozenset({"checkpoint", "sweep_dir", "output_dir", "use_ema", "device", "n_trials"})
-# Config groups an eval override may swap, and the config node each one fills.
-SWAPPABLE_GROUPS = {"task": "task", "obs": "obs", "noise_scheduler": "policy.noise_scheduler"}
+
+
+def config_groups(overrides: list[str]) -> dict[str, str]:
+    """The config groups of eval.py's config, each by the key that overrides it (``obs``,
+    ``rgb_model``, ``safety@task.eval_runner.safety``), with the node its option fills
+    (``policy.obs_encoder.rgb_model``; '' for a ``_global_`` one such as ``experiment``).
+
+    Hydra's defaults list for ``overrides`` says it: eval.py's own Hydra when it runs, else
+    one on the repository's conf/ (evaluate() called from Python).
+    """
+    def defaults():
+        loader = GlobalHydra.instance().config_loader()
+        return loader.compute_defaults_list("eval", overrides, RunMode.RUN).defaults
+
+    if GlobalHydra.instance().is_initialized():
+        entries = defaults()
+    else:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            entries = defaults()
+    groups = {}
+    for entry in entries:
+        group = entry.config_path.rpartition("/")[0]
+        if group and not group.startswith("hydra"):
+            # A group option with its own defaults list (task/*) appears as its _self_ entry,
+            # which has no override key of its own.
+            groups[entry.override_key or group] = entry.package
+    return groups
 
 
 def apply_overrides(train_cfg: DictConfig, composed: DictConfig, overrides: list[str]) -> list[str]:
     """Apply the user's overrides, as ``composed`` resolved them, to ``train_cfg`` in place.
 
-    Returns the overrides applied. Config groups (``task=...``, ``obs=...``) replace the
-    whole node; ``+experiment=...`` is refused because it changes many keys at once.
+    Returns the overrides applied. A config group (``task=...``, ``rgb_model=...``) replaces
+    the whole node it fills; one that fills the root (``+experiment=...``) is refused because
+    it changes many keys at once.
     """
+    groups = config_groups(overrides)
     parsed = OverridesParser.create().parse_overrides(overrides)
     applied = []
+
+    def group_key(override) -> str:
+        name = override.key_or_group
+        return name if override.package is None else f"{name}@{override.package}"
+
     # Whole groups first so that a key override inside them (task.dataset_path=...) wins.
-    parsed.sort(key=lambda o: o.key_or_group not in SWAPPABLE_GROUPS)
+    parsed.sort(key=lambda o: group_key(o) not in groups)
     for override in parsed:
         key = override.key_or_group
         if key in EVAL_KEYS or key.startswith("hydra"):
             continue
-        if key == "experiment":
+        node_key = groups.get(group_key(override), key)
+        if node_key == "":
             raise ValueError(
-                "eval.py evaluates a checkpoint with its own config; +experiment=... would "
-                "change many keys at once. Override single keys instead "
+                f"eval.py evaluates a checkpoint with its own config; {override.input_line} "
+                "would change many keys at once. Override single keys instead "
                 "(e.g. policy.num_inference_steps=10)."
             )
         if override.is_delete():
-            OmegaConf.update(train_cfg, key, None, force_add=True)
-        elif key in SWAPPABLE_GROUPS:
-            node_key = SWAPPABLE_GROUPS[key]
-            node = OmegaConf.to_container(OmegaConf.select(composed, node_key), resolve=False)
-            OmegaConf.update(train_cfg, node_key, node, merge=False, force_add=True)
+            OmegaConf.update(train_cfg, node_key, None, force_add=True)
         else:
-            value = OmegaConf.select(composed, key)
+            value = OmegaConf.select(composed, node_key)
             if isinstance(value, DictConfig):
                 value = OmegaConf.to_container(value, resolve=False)
-            OmegaConf.update(train_cfg, key, value, merge=False, force_add=True)
+            OmegaConf.update(train_cfg, node_key, value, merge=False, force_add=True)
         applied.append(override.input_line)
     return applied
 
@@ -79,7 +111,6 @@ def _shape_summary(shape_meta: DictConfig | dict) -> dict[str, Any]:
 
 def check_fits(trained_cfg: DictConfig, cfg: DictConfig, applied: list[str], source: str) -> None:
     """Refuse overrides that give the policy other observations or actions than it learnt."""
-    apply_obs_variant(cfg)
     trained = _shape_summary(trained_cfg.shape_meta)
     requested = _shape_summary(cfg.shape_meta)
     # Same shapes but another torque representation would feed the policy foreign inputs.
@@ -119,7 +150,11 @@ def evaluate(eval_cfg: DictConfig, overrides: list[str]) -> dict[str, Any]:
     (output_dir / EVAL_CONFIG).write_text(OmegaConf.to_yaml(cfg, resolve=True), encoding="utf-8")
 
     device = resolve_device(eval_cfg.device)
-    policy = load_policy(checkpoint, cfg, use_ema=eval_cfg.use_ema, source=source).to(device)
+    # Overrides that change the network (rgb_model=..., policy.down_dims=...) are applied
+    # too; the weights then do not fit, and the error names them.
+    weights_source = f"{source} with the overrides {applied}" if applied else source
+    policy = load_policy(checkpoint, cfg, use_ema=eval_cfg.use_ema, source=weights_source)
+    policy = policy.to(device)
     runner_cfg = cfg.task.get("eval_runner") or cfg.task.env_runner
     runner_kwargs = {"output_dir": str(output_dir)}
     if eval_cfg.get("n_trials") is not None:

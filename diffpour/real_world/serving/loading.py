@@ -51,7 +51,7 @@ def load_policy_from_checkpoint(
         policy = policy.to(target)
     return LoadedPolicy(
         policy=policy,
-        shape_meta=OmegaConf.to_container(cfg.shape_meta, resolve=True),  # set by load_policy
+        shape_meta=OmegaConf.to_container(cfg.shape_meta, resolve=True),
         control_hz=control_hz,
         source=source,
         torque_representation=str(cfg.obs.get("torque_representation", "raw")),

@@ -12,7 +12,7 @@ from nbclient import NotebookClient
 from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
-from diffpour.force.arms import gripper_column
+from diffpour.common.schema import gripper_column
 from diffpour.force.evaluation import payload_errors, segmentation_errors
 from diffpour.force.gravity import residual_torque
 from diffpour.force.ground_truth import (

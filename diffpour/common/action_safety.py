@@ -30,15 +30,13 @@ import mujoco
 import numpy as np
 
 from diffpour.common.config import to_plain
-from diffpour.force.arms import ARMS, arm_joint_slice, gripper_column
+from diffpour.common.schema import ACTION_DIM, ARMS, GRIPPERS, JOINTS_PER_ARM, arm_joint_slice
 from diffpour.force.gravity import default_model
 from diffpour.sim.pouring_env import JOINT_SPEED_LIMITS
 from diffpour.sim.scene import SCENE_XML
 
-ACTION_DIM = 16
 MODES = ("clamp", "stop")
 CHECKS = ("non_finite", "joint_limit", "joint_step", "gripper_rate", "workspace")
-GRIPPERS = slice(gripper_column(ARMS[0]), gripper_column(ARMS[-1]) + 1)
 BISECTION_STEPS = 20  # 2^-20 of one step: far below a micrometre at the TCP
 
 
@@ -116,7 +114,7 @@ def _scene_model() -> mujoco.MjModel:
 def joint_ranges() -> tuple[np.ndarray, np.ndarray]:
     """(lower, upper) of the 14 arm joints in action order, from the iiwa 7 model."""
     model = _scene_model()
-    ids = [model.joint(f"{arm}/A{i}").id for arm in ARMS for i in range(1, 8)]
+    ids = [model.joint(f"{arm}/A{i}").id for arm in ARMS for i in range(1, JOINTS_PER_ARM + 1)]
     return model.jnt_range[ids, 0].copy(), model.jnt_range[ids, 1].copy()
 
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from diffpour.force.arms import ARMS, arm_joint_slice
+from diffpour.common.schema import ARMS, N_ARM_JOINTS, ROBOT_STATE_DIM, arm_joint_slice
 from diffpour.force.gravity import default_model
 
 DERIVED_SHAPES: dict[str, tuple[int, ...]] = {"ee_pose": (9 * len(ARMS),)}
@@ -31,9 +31,9 @@ def tcp_pose_features(robot_state: np.ndarray) -> np.ndarray:
     state = np.asarray(robot_state, dtype=np.float64)
     single = state.ndim == 1
     state = np.atleast_2d(state)
-    if state.shape[1] not in (14, 16):
-        raise ValueError(f"ee_pose is derived from robot_state (T, 16) or joint positions "
-                         f"(T, 14), found shape {np.shape(robot_state)}")
+    if state.shape[1] not in (N_ARM_JOINTS, ROBOT_STATE_DIM):
+        raise ValueError(f"ee_pose is derived from robot_state (T, {ROBOT_STATE_DIM}) or joint "
+                         f"positions (T, {N_ARM_JOINTS}), found shape {np.shape(robot_state)}")
     out = np.empty((len(state), DERIVED_SHAPES["ee_pose"][0]), dtype=np.float32)
     for k, arm in enumerate(ARMS):
         arm_model = default_model().arms[arm]

@@ -18,9 +18,23 @@ import numpy as np
 from tqdm import tqdm
 
 from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.common.schema import (
+    ACTION,
+    ARMS,
+    CAMERAS,
+    EE_WRENCH,
+    EE_WRENCH_DIM,
+    JOINT_TORQUE,
+    JOINTS_PER_ARM,
+    N_ARM_JOINTS,
+    ROBOT_STATE,
+    TIMESTAMP,
+    arm_joint_slice,
+    gripper_column,
+    joint_column,
+    wrench_slice,
+)
 
-N_JOINTS = 7
-STATE_DIM = 2 * N_JOINTS + 2
 FPS = 10.0
 # Per-joint gravity-torque gains [Nm] of a 7-DoF arm (larger at the shoulder).
 _GRAVITY_GAIN = np.array([0.5, 30.0, 1.0, 15.0, 0.6, 3.0, 0.2])
@@ -35,23 +49,24 @@ def _ramp(t: np.ndarray, centre: float, width: float) -> np.ndarray:
 def _episode_states(rng: np.random.Generator, length: int) -> np.ndarray:
     """(T, 16) joint positions [rad] and gripper commands, smooth in time."""
     t = np.linspace(0.0, 1.0, length)
-    base = rng.uniform(-0.6, 0.6, size=2 * N_JOINTS)
-    amp = rng.uniform(0.15, 0.5, size=2 * N_JOINTS)
-    freq = rng.uniform(0.3, 1.0, size=2 * N_JOINTS)
-    phase = rng.uniform(0.0, 2 * np.pi, size=2 * N_JOINTS)
+    base = rng.uniform(-0.6, 0.6, size=N_ARM_JOINTS)
+    amp = rng.uniform(0.15, 0.5, size=N_ARM_JOINTS)
+    freq = rng.uniform(0.3, 1.0, size=N_ARM_JOINTS)
+    phase = rng.uniform(0.0, 2 * np.pi, size=N_ARM_JOINTS)
     q = base + amp * np.sin(2 * np.pi * freq * t[:, None] + phase)
     right_close = _ramp(t, rng.uniform(0.15, 0.3), 0.03)
     left_close = _ramp(t, rng.uniform(0.35, 0.5), 0.03)
     # The pour: the left wrist (q7) rolls once the source is grasped.
-    q[:, N_JOINTS - 1] += 1.5 * left_close * _ramp(t, 0.65, 0.05)
+    q[:, joint_column("left", JOINTS_PER_ARM)] += 1.5 * left_close * _ramp(t, 0.65, 0.05)
     return np.concatenate([q, left_close[:, None], right_close[:, None]], axis=1)
 
 
 def _torques(state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """(T, 14) gravity-like torque of both arms plus the weight of a held container."""
     out = []
-    for arm, grip_col in ((0, 2 * N_JOINTS), (1, 2 * N_JOINTS + 1)):
-        q = state[:, arm * N_JOINTS : (arm + 1) * N_JOINTS]
+    for arm in ARMS:
+        q = state[:, arm_joint_slice(arm)]
+        grip_col = gripper_column(arm)
         load = 1.0 + 0.6 * state[:, grip_col : grip_col + 1]  # container adds weight
         tau = _GRAVITY_GAIN * load * np.sin(np.cumsum(q, axis=1))
         out.append(tau)
@@ -62,13 +77,15 @@ def _torques(state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def _wrench(state: np.ndarray, torque: np.ndarray) -> np.ndarray:
     """(T, 12) per-arm force/torque: the held container's weight, tilted by the wrist."""
     t = len(state)
-    wrench = np.zeros((t, 12))
-    for arm, grip_col in ((0, 2 * N_JOINTS), (1, 2 * N_JOINTS + 1)):
-        roll = state[:, arm * N_JOINTS + N_JOINTS - 1]
-        weight = 9.81 * 0.8 * state[:, grip_col]
-        wrench[:, arm * 6 + 1] = weight * np.sin(roll)
-        wrench[:, arm * 6 + 2] = -weight * np.cos(roll)
-        wrench[:, arm * 6 + 3] = 0.05 * torque[:, arm * N_JOINTS + N_JOINTS - 1]
+    wrench = np.zeros((t, EE_WRENCH_DIM))
+    for arm in ARMS:
+        wrist = joint_column(arm, JOINTS_PER_ARM)
+        roll = state[:, wrist]
+        weight = 9.81 * 0.8 * state[:, gripper_column(arm)]
+        arm_wrench = wrench[:, wrench_slice(arm)]  # a view: [Fx Fy Fz Tx Ty Tz]
+        arm_wrench[:, 1] = weight * np.sin(roll)
+        arm_wrench[:, 2] = -weight * np.cos(roll)
+        arm_wrench[:, 3] = 0.05 * torque[:, wrist]
     return wrench
 
 
@@ -82,13 +99,14 @@ def _render(state: np.ndarray, camera_index: int, image_shape: tuple[int, int]) 
     radius = max(2, min(h, w) // 10)
     for i, s in enumerate(state):
         frame = frames[i]
-        for arm, colour in ((0, (220, 40, 40)), (1, (40, 220, 40))):
-            qa, qb = s[arm * N_JOINTS + j], s[arm * N_JOINTS + j + 3]
+        for arm, colour in zip(ARMS, ((220, 40, 40), (40, 220, 40)), strict=True):
+            first = arm_joint_slice(arm).start
+            qa, qb = s[first + j], s[first + j + 3]
             cx = int(w * (0.5 + 0.4 * np.sin(qa)))
             cy = int(h * (0.5 + 0.4 * np.sin(qb)))
-            r = int(radius * (1.0 + 0.8 * s[2 * N_JOINTS + arm]))
+            r = int(radius * (1.0 + 0.8 * s[gripper_column(arm)]))
             cv2.circle(frame, (cx, cy), r, colour, thickness=-1)
-        roll = s[N_JOINTS - 1]
+        roll = s[joint_column("left", JOINTS_PER_ARM)]
         px = int(w * (0.5 + 0.45 * np.cos(roll)))
         py = int(h * (0.5 + 0.45 * np.sin(roll)))
         cv2.circle(frame, (px, py), max(1, radius // 2), (40, 40, 230), thickness=-1)
@@ -99,7 +117,7 @@ def make_synthetic_episode(
     rng: np.random.Generator,
     episode_length: int = 40,
     image_shape: tuple[int, int] = (240, 320),
-    cameras: Sequence[str] = ("camera_0", "camera_1", "camera_2"),
+    cameras: Sequence[str] = CAMERAS,
     start_time: float = 0.0,
     include_wrench: bool = True,
 ) -> dict[str, np.ndarray]:
@@ -112,12 +130,12 @@ def make_synthetic_episode(
     episode = {}
     for c, name in enumerate(cameras):
         episode[name] = _render(state, c, tuple(image_shape))
-    episode["robot_state"] = state.astype(np.float32)
-    episode["joint_torque"] = torque.astype(np.float32)
-    episode["action"] = action.astype(np.float32)
+    episode[ROBOT_STATE] = state.astype(np.float32)
+    episode[JOINT_TORQUE] = torque.astype(np.float32)
+    episode[ACTION] = action.astype(np.float32)
     if include_wrench:
-        episode["ee_wrench"] = _wrench(state, torque).astype(np.float32)
-    episode["timestamp"] = start_time + np.arange(episode_length, dtype=np.float64) / FPS
+        episode[EE_WRENCH] = _wrench(state, torque).astype(np.float32)
+    episode[TIMESTAMP] = start_time + np.arange(episode_length, dtype=np.float64) / FPS
     return episode
 
 
@@ -126,7 +144,7 @@ def write_synthetic_pouring_dataset(
     n_episodes: int = 4,
     episode_length: int = 40,
     image_shape: tuple[int, int] = (240, 320),
-    cameras: Sequence[str] = ("camera_0", "camera_1", "camera_2"),
+    cameras: Sequence[str] = CAMERAS,
     seed: int = 0,
     include_wrench: bool = True,
     length_jitter: int = 0,

@@ -30,6 +30,14 @@ import numpy as np
 
 from diffpour.common.codecs import is_image_array
 from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.common.schema import (
+    ARMS,
+    GRIPPERS,
+    JOINTS_PER_ARM,
+    N_ARM_JOINTS,
+    ROBOT_STATE_DIM,
+    arm_joint_slice,
+)
 from diffpour.dataset.info import _rate
 
 DEFAULT_FPS = 10.0  # when the store records no rate and no fps= is given
@@ -39,7 +47,6 @@ PANEL_HEIGHT = 110
 AXIS_HEIGHT = 34  # the time axis' ticks and label under the last panel
 TOP_MARGIN = 12  # above the first panel: the step, time and phase of the frame
 READ_BLOCK = 64  # camera steps decoded per read
-N_JOINTS = 7
 TORQUE_KEYS = ("joint_torque", "external_torque")
 CAMERA_NAMES = {"camera_0": "top", "camera_1": "left wrist", "camera_2": "right wrist"}
 CURSOR_BGR = (30, 30, 30)
@@ -100,22 +107,23 @@ def _panels(buffer: ReplayBuffer, steps: slice) -> list[_Panel]:
     torque_key = next((k for k in TORQUE_KEYS if k in buffer), None)
     if torque_key is not None:
         torque = np.asarray(buffer[torque_key][steps], dtype=np.float64)
-        if torque.ndim == 2 and torque.shape[1] == 2 * N_JOINTS:
-            for arm, start in (("left", 0), ("right", N_JOINTS)):
+        if torque.ndim == 2 and torque.shape[1] == N_ARM_JOINTS:
+            for arm in ARMS:
+                start = arm_joint_slice(arm).start
                 panels.append(_Panel(
                     f"{arm} {torque_key} [Nm]",
-                    [(f"j{j + 1}", torque[:, start + j]) for j in range(N_JOINTS)],
+                    [(f"j{j + 1}", torque[:, start + j]) for j in range(JOINTS_PER_ARM)],
                 ))
         elif torque.ndim == 2:
             panels.append(_Panel(f"{torque_key} [Nm]", [
                 (f"{j}", torque[:, j]) for j in range(torque.shape[1])]))
-    # Gripper commands: columns 14 (left) and 15 (right) of the action, as of robot_state.
+    # Gripper commands: the GRIPPERS columns of the action, as of robot_state.
     for key in ("action", "robot_state"):
-        if key in buffer and buffer[key].ndim == 2 and buffer[key].shape[1] == 2 * N_JOINTS + 2:
-            values = np.asarray(buffer[key][steps], dtype=np.float64)
+        if key in buffer and buffer[key].ndim == 2 and buffer[key].shape[1] == ROBOT_STATE_DIM:
+            grippers = np.asarray(buffer[key][steps], dtype=np.float64)[:, GRIPPERS]
             panels.append(_Panel(
                 f"gripper command ({key})",
-                [("left", values[:, 2 * N_JOINTS]), ("right", values[:, 2 * N_JOINTS + 1])],
+                [(arm, grippers[:, i]) for i, arm in enumerate(ARMS)],
                 kind="grippers",
             ))
             break

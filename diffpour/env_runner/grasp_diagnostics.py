@@ -14,7 +14,10 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-ARM_GRIPPER_INDEX = {"left": 0, "right": 1}  # info["approach"] arms -> robot_state[14 + i]
+from diffpour.common.schema import ARMS
+
+# info["approach"] arms -> their gripper command, robot_state[schema.GRIPPERS][i]
+ARM_GRIPPER_INDEX = {arm: i for i, arm in enumerate(ARMS)}
 CLOSED = 0.5
 
 

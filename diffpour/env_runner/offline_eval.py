@@ -18,16 +18,13 @@ import tqdm
 from torch.utils.data import ConcatDataset, DataLoader, Subset
 
 from diffpour.common.pytorch_util import to_device
+from diffpour.common.schema import ACTION_NAMES
 from diffpour.env_runner.base_runner import BaseRunner
 from diffpour.model.common.action_representation import STATE_KEY
 from diffpour.policy.diffusion_unet_hybrid_image_policy import execution_slice
 
-# Order of the 16 action dimensions of the kuka_pouring schema (same as robot_state).
-KUKA_ACTION_NAMES = (
-    [f"left_q{i}" for i in range(1, 8)]
-    + [f"right_q{i}" for i in range(1, 8)]
-    + ["left_gripper", "right_gripper"]
-)
+# Names of the action dimensions of the kuka_pouring schema (same as robot_state).
+KUKA_ACTION_NAMES = list(ACTION_NAMES)
 RESULT_FILE = "offline_action_error.json"
 
 

@@ -41,6 +41,7 @@ from diffpour.analysis.subtask_report import (
 )
 from diffpour.common.action_safety import ActionSafetyConfig, ActionSafetyFilter, combine_reports
 from diffpour.common.codecs import jpeg_codec
+from diffpour.common.schema import CAMERAS, GRIPPERS
 from diffpour.dataset.derived_obs import derived_observation, is_derived
 from diffpour.dataset.pouring_image_dataset import frames_to_tensor
 from diffpour.dataset.shape_meta import parse_shape_meta
@@ -50,7 +51,7 @@ from diffpour.env_runner.grasp_diagnostics import GraspTrace
 from diffpour.env_runner.grasp_diagnostics import summarize as summarize_grasps
 from diffpour.force.gravity import check_torque_representation, torque_observation
 
-VIDEO_KEYS = ("camera_0", "camera_1", "camera_2")
+VIDEO_KEYS = CAMERAS
 FRAME_CODECS = {"jpeg": jpeg_codec, "none": None}
 
 
@@ -260,7 +261,7 @@ class SimPouringRunner(BaseRunner):
                     trial = active[w]
                     stepped = zip(report.observations, report.infos, strict=True)
                     for k, (o, info) in enumerate(stepped):
-                        trial.grasp.update(trial.steps + k, o["robot_state"][14:16], info)
+                        trial.grasp.update(trial.steps + k, o["robot_state"][GRIPPERS], info)
                     trial.steps += len(report.observations)
                     trial.history.extend(self._observe(o) for o in report.observations)
                     trial.frames.extend(report.frames)

@@ -25,11 +25,18 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from diffpour.force.arms import ARMS, N_ARM_JOINTS, arm_joint_slice, gripper_column
+from diffpour.common.schema import (
+    ARMS,
+    JOINTS_PER_ARM,
+    N_ARM_JOINTS,
+    ROBOT_STATE_DIM,
+    arm_joint_slice,
+    gripper_column,
+)
 from diffpour.force.tool import SIM_GRIPPER, Tool, ToolSetting
 
 ARM_XML = Path(__file__).resolve().parents[1] / "sim" / "assets" / "iiwa7.xml"
-ARM_JOINT_NAMES = tuple(f"A{k}" for k in range(1, N_ARM_JOINTS + 1))
+ARM_JOINT_NAMES = tuple(f"A{k}" for k in range(1, JOINTS_PER_ARM + 1))
 FINGER_JOINT_NAMES = ("finger_left", "finger_right")
 FLANGE_SITE = "flange"
 TCP_SITE = "tcp"
@@ -152,7 +159,7 @@ class ArmModel:
         """TCP position in flange axes (where a grasped object sits), zero if no TCP site."""
         if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE) < 0:
             return np.zeros(3)
-        self._set_state(np.zeros(N_ARM_JOINTS), None)
+        self._set_state(np.zeros(JOINTS_PER_ARM), None)
         mujoco.mj_kinematics(self.model, self.data)
         flange_rot = self.data.site_xmat[self.flange_site].reshape(3, 3)
         delta = self.data.site(TCP_SITE).xpos - self.data.site_xpos[self.flange_site]
@@ -172,7 +179,7 @@ class ArmModel:
 
     def gravity_torque(self, q: np.ndarray, gripper: np.ndarray | None = None) -> np.ndarray:
         """tau_grav(q) [Nm]: the joint torque that holds the arm still; q (7,) or (T, 7)."""
-        q, single = _as_batch(q, N_ARM_JOINTS, "q")
+        q, single = _as_batch(q, JOINTS_PER_ARM, "q")
         grip = self._gripper_batch(gripper, len(q))
         out = np.empty_like(q)
         for t in range(len(q)):
@@ -184,9 +191,9 @@ class ArmModel:
     def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
                          gripper: np.ndarray | None = None) -> np.ndarray:
         """M(q) qdd + C(q, qd) qd + g(q) + joint damping [Nm]; arrays (7,) or (T, 7)."""
-        q, single = _as_batch(q, N_ARM_JOINTS, "q")
-        qd, _ = _as_batch(qd, N_ARM_JOINTS, "qd")
-        qdd, _ = _as_batch(qdd, N_ARM_JOINTS, "qdd")
+        q, single = _as_batch(q, JOINTS_PER_ARM, "q")
+        qd, _ = _as_batch(qd, JOINTS_PER_ARM, "qd")
+        qdd, _ = _as_batch(qdd, JOINTS_PER_ARM, "qdd")
         if not len(q) == len(qd) == len(qdd):
             raise ValueError(f"q, qd, qdd must have the same length, found {len(q)}, {len(qd)}, "
                              f"{len(qdd)}")
@@ -208,7 +215,7 @@ class ArmModel:
     def point_jacobians(self, q: np.ndarray, offset=None):
         """Translational and rotational Jacobians (3, 7) of a point ``offset`` [m] from the
         flange (flange axes; default the TCP), and the point's position in the base frame."""
-        q, _ = _as_batch(q, N_ARM_JOINTS, "q")
+        q, _ = _as_batch(q, JOINTS_PER_ARM, "q")
         self._set_state(q[0], None)
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_comPos(self.model, self.data)
@@ -249,9 +256,9 @@ class DualArmModel:
     def gravity_torque(self, robot_state: np.ndarray) -> np.ndarray:
         """tau_grav (T, 14) for robot_state (T, 16) (grippers used) or joint positions (T, 14)."""
         state, single = _robot_state_batch(robot_state)
-        out = np.empty((len(state), 2 * N_ARM_JOINTS))
+        out = np.empty((len(state), N_ARM_JOINTS))
         for arm, model in self.arms.items():
-            grip = state[:, gripper_column(arm)] if state.shape[1] == 16 else None
+            grip = state[:, gripper_column(arm)] if state.shape[1] == ROBOT_STATE_DIM else None
             out[:, arm_joint_slice(arm)] = model.gravity_torque(state[:, arm_joint_slice(arm)],
                                                                 grip)
         return out[0] if single else out
@@ -265,12 +272,12 @@ class DualArmModel:
             raise ValueError(f"timestamps has {len(t)} steps, robot_state {len(state)}")
         if len(t) < 3:
             raise ValueError(f"inverse dynamics needs at least 3 steps, found {len(t)}")
-        out = np.empty((len(state), 2 * N_ARM_JOINTS))
+        out = np.empty((len(state), N_ARM_JOINTS))
         for arm, model in self.arms.items():
             q = state[:, arm_joint_slice(arm)]
             qd = np.gradient(q, t, axis=0)
             qdd = np.gradient(qd, t, axis=0)
-            grip = state[:, gripper_column(arm)] if state.shape[1] == 16 else None
+            grip = state[:, gripper_column(arm)] if state.shape[1] == ROBOT_STATE_DIM else None
             out[:, arm_joint_slice(arm)] = model.inverse_dynamics(q, qd, qdd, grip)
         return out
 
@@ -279,9 +286,10 @@ def _robot_state_batch(robot_state: np.ndarray) -> tuple[np.ndarray, bool]:
     state = np.asarray(robot_state, dtype=np.float64)
     single = state.ndim == 1
     state = state.reshape(1, -1) if single else state
-    if state.ndim != 2 or state.shape[1] not in (14, 16):
-        raise ValueError("robot_state must be (T, 16) [left q1..q7, right q1..q7, grippers] or "
-                         f"(T, 14) joint positions, found shape {np.shape(robot_state)}")
+    if state.ndim != 2 or state.shape[1] not in (N_ARM_JOINTS, ROBOT_STATE_DIM):
+        raise ValueError(f"robot_state must be (T, {ROBOT_STATE_DIM}) [left q1..q7, right q1..q7, "
+                         f"grippers] or (T, {N_ARM_JOINTS}) joint positions, found shape "
+                         f"{np.shape(robot_state)}")
     if not np.all(np.isfinite(state)):
         raise ValueError("robot_state contains NaN or Inf")
     return state, single
@@ -319,11 +327,11 @@ def residual_torque(robot_state: np.ndarray, joint_torque: np.ndarray,
     if dynamics not in ("gravity", "inverse"):
         raise ValueError(f"dynamics must be 'gravity' or 'inverse', found {dynamics!r}")
     torque = np.asarray(joint_torque)
-    if torque.ndim != 2 or torque.shape[1] != 2 * N_ARM_JOINTS:
-        raise ValueError(f"joint_torque must be (T, 14), found shape {torque.shape}")
+    if torque.ndim != 2 or torque.shape[1] != N_ARM_JOINTS:
+        raise ValueError(f"joint_torque must be (T, {N_ARM_JOINTS}), found shape {torque.shape}")
     state = np.asarray(robot_state)
     if state.ndim != 2 or len(state) != len(torque):
-        raise ValueError(f"robot_state must be (T, 16) with T = {len(torque)} like "
+        raise ValueError(f"robot_state must be (T, {ROBOT_STATE_DIM}) with T = {len(torque)} like "
                          f"joint_torque, found shape {state.shape}")
     model = model or default_model()
     dtype = torque.dtype if np.issubdtype(torque.dtype, np.floating) else np.float64

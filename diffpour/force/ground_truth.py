@@ -13,13 +13,13 @@ from functools import lru_cache
 
 import numpy as np
 
-from diffpour.force.arms import gripper_column
+from diffpour.common.schema import CONTAINERS, GRAIN_KEYS, POSE_DIM, gripper_column
 from diffpour.force.segmentation import EVENT_NAMES, KeyEvents
 
 # Empty source container of the simulated workcell [kg] (diffpour.sim.scene.SceneConfig).
 DEFAULT_CONTAINER_MASS = 0.12
-# data/object_state: source position (3), quaternion (4), target position (3), quaternion (4)
-SOURCE_Z = 2
+# The source's z in data/object_state (each container's pose [x y z qw qx qy qz]).
+SOURCE_Z = CONTAINERS.index("source") * POSE_DIM + 2
 
 
 def container_mass(attrs: Mapping) -> float:
@@ -86,8 +86,7 @@ def grain_mass(episode: Mapping[str, np.ndarray], attrs: Mapping, episode_index:
 
 
 def _grain_count(episode: Mapping[str, np.ndarray]) -> int:
-    keys = [k for k in ("grains_source", "grains_target", "grains_spilled", "grains_flight")
-            if k in episode]
+    keys = [k for k in GRAIN_KEYS if k in episode]
     return sum(int(np.asarray(episode[k])[0]) for k in keys)
 
 

@@ -22,7 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffpour.force.arms import N_ARM_JOINTS, arm_joint_slice, gripper_column
+from diffpour.common.schema import (
+    JOINTS_PER_ARM,
+    N_ARM_JOINTS,
+    ROBOT_STATE_DIM,
+    arm_joint_slice,
+    gripper_column,
+)
 from diffpour.force.gravity import ArmModel, DualArmModel, default_model
 
 MODES = ("point", "free_com")
@@ -42,10 +48,10 @@ def payload_regressor(arm_model: ArmModel, q: np.ndarray, mode: str = "point",
     """Regressor A (T, 7, k) with tau_res[t] ~= A[t] @ theta; k = 1 (point) or 3 (free_com)."""
     if mode not in MODES:
         raise ValueError(f"payload mode must be one of {MODES}, found {mode!r}")
-    q = np.asarray(q, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
+    q = np.asarray(q, dtype=np.float64).reshape(-1, JOINTS_PER_ARM)
     g = arm_model.gravity
     columns = 1 if mode == "point" else 3
-    regressor = np.empty((len(q), N_ARM_JOINTS, columns))
+    regressor = np.empty((len(q), JOINTS_PER_ARM, columns))
     for t in range(len(q)):
         jacp, jacr, _ = arm_model.point_jacobians(q[t], offset)
         regressor[t, :, 0] = g * jacp[2]
@@ -66,16 +72,16 @@ def estimate_payload(residual: np.ndarray, q: np.ndarray, arm_model: ArmModel | 
     steps whose mass sensitivity ||d tau / d m|| is below ``min_sensitivity`` [Nm/kg] give NaN
     instead of a guess.
     """
-    residual = np.asarray(residual, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
-    q = np.asarray(q, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
+    residual = np.asarray(residual, dtype=np.float64).reshape(-1, JOINTS_PER_ARM)
+    q = np.asarray(q, dtype=np.float64).reshape(-1, JOINTS_PER_ARM)
     if len(residual) != len(q):
         raise ValueError(f"residual has {len(residual)} steps, q has {len(q)}")
     arm_model = arm_model or default_model().arms["left"]
     regressor = payload_regressor(arm_model, q, mode, offset)
     if joints is not None:
         rows = [int(j) - 1 for j in joints]
-        if any(not 0 <= r < N_ARM_JOINTS for r in rows):
-            raise ValueError(f"joints must be 1-based in 1..7, found {list(joints)}")
+        if any(not 0 <= r < JOINTS_PER_ARM for r in rows):
+            raise ValueError(f"joints must be 1-based in 1..{JOINTS_PER_ARM}, found {list(joints)}")
         regressor, residual = regressor[:, rows], residual[:, rows]
     # normal equations per step, summed over the window with cumulative sums
     normal = np.einsum("tjk,tjl->tkl", regressor, regressor)
@@ -123,9 +129,11 @@ def estimate_held_mass(robot_state: np.ndarray, joint_torque: np.ndarray, arm: s
     model = model or default_model()
     state = np.asarray(robot_state, dtype=np.float64)
     torque = np.asarray(joint_torque, dtype=np.float64)
-    if state.ndim != 2 or state.shape[1] != 16 or torque.shape != (len(state), 14):
-        raise ValueError(f"robot_state must be (T, 16) and joint_torque (T, 14), found "
-                         f"{state.shape} and {torque.shape}")
+    if state.ndim != 2 or state.shape[1] != ROBOT_STATE_DIM or (
+        torque.shape != (len(state), N_ARM_JOINTS)
+    ):
+        raise ValueError(f"robot_state must be (T, {ROBOT_STATE_DIM}) and joint_torque "
+                         f"(T, {N_ARM_JOINTS}), found {state.shape} and {torque.shape}")
     arm_model = model.arms[arm]
     q = state[:, arm_joint_slice(arm)]
     tau_grav = arm_model.gravity_torque(q, state[:, gripper_column(arm)])
@@ -144,8 +152,8 @@ def fit_velocity_torque(residual: np.ndarray, qd: np.ndarray, unloaded: np.ndarr
     friction, or a servo's tracking lag), fitted by least squares on ``unloaded`` steps where
     the arm holds nothing (e.g. before the grasp): residual_j ~= b_j * qd_j there.
     Subtract ``b * qd`` from the residual before :func:`estimate_payload`."""
-    residual = np.asarray(residual, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
-    qd = np.asarray(qd, dtype=np.float64).reshape(-1, N_ARM_JOINTS)
+    residual = np.asarray(residual, dtype=np.float64).reshape(-1, JOINTS_PER_ARM)
+    qd = np.asarray(qd, dtype=np.float64).reshape(-1, JOINTS_PER_ARM)
     unloaded = np.asarray(unloaded, dtype=bool).reshape(-1)
     if not len(residual) == len(qd) == len(unloaded):
         raise ValueError(f"residual, qd and unloaded must have the same length, found "

@@ -9,7 +9,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from diffpour.force.arms import ARMS, arm_joint_slice, joint_column
+from diffpour.common.schema import ARMS, JOINTS_PER_ARM, arm_joint_slice, joint_column
 from diffpour.force.segmentation import EpisodeSegmentation, KeyEvents
 
 EVENT_COLOURS = ("tab:green", "tab:orange", "tab:red", "tab:purple", "tab:brown")
@@ -24,7 +24,7 @@ def plot_joint_torques(timestamps: np.ndarray, joint_torque: np.ndarray, title: 
             ax.plot(timestamps, torque[:, j], lw=1.0, label=f"joint {j + 1}")
         ax.set_ylabel(f"{arm} arm torque [Nm]")
         ax.grid(alpha=0.3)
-    axes[0].legend(ncol=7, fontsize=7, loc="upper right")
+    axes[0].legend(ncol=JOINTS_PER_ARM, fontsize=7, loc="upper right")
     axes[-1].set_xlabel("time [s]")
     fig.suptitle(title or "Joint torques over time")
     fig.tight_layout()

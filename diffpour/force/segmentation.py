@@ -26,7 +26,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.signal import find_peaks, peak_widths, savgol_filter
 
-from diffpour.force.arms import arm_joint_slice, joint_column
+from diffpour.common.schema import N_ARM_JOINTS, arm_joint_slice, joint_column
 
 EVENT_NAMES = ("motion_onset", "pour_start", "pour_end")
 PHASE_NAMES = ("before_motion", "transport", "pouring", "after_pour")
@@ -402,8 +402,8 @@ def segment_episode(
         raise ValueError(f"episode {episode_index} has no 'joint_torque'; "
                          f"found keys {sorted(episode)}")
     torque = np.asarray(episode["joint_torque"])
-    if torque.ndim != 2 or torque.shape[1] != 14:
-        raise ValueError(f"episode {episode_index} 'joint_torque' must be (T, 14), "
+    if torque.ndim != 2 or torque.shape[1] != N_ARM_JOINTS:
+        raise ValueError(f"episode {episode_index} 'joint_torque' must be (T, {N_ARM_JOINTS}), "
                          f"found {torque.shape}")
     t = episode_timestamps(episode, len(torque), cfg.default_dt)
     dt = _median_dt(t, cfg.default_dt)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffpour.force.arms import ARMS
+from diffpour.common.schema import ARMS
 
 SIM_GRIPPER = "sim_gripper"
 _TOOL_KEYS = ("mass", "com", "inertia", "tcp")

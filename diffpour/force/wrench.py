@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffpour.force.arms import wrench_force_slice
+from diffpour.common.schema import EE_WRENCH_DIM, wrench_force_slice
 
 # Table 5.1 of the thesis divides by 9.81 (9.80665 changes its second decimal in grams).
 GRAVITY = 9.81
@@ -122,8 +122,9 @@ def mass_estimation_table(
 def arm_forces(ee_wrench: np.ndarray, arm: str = "left") -> np.ndarray:
     """The arm's [Fx Fy Fz] (T, 3) from an ee_wrench array (T, 12)."""
     ee_wrench = np.asarray(ee_wrench, dtype=np.float64)
-    if ee_wrench.ndim != 2 or ee_wrench.shape[1] != 12:
-        raise ValueError(f"ee_wrench must be (T, 12) = left/right [F T], found {ee_wrench.shape}")
+    if ee_wrench.ndim != 2 or ee_wrench.shape[1] != EE_WRENCH_DIM:
+        raise ValueError(f"ee_wrench must be (T, {EE_WRENCH_DIM}) = left/right [F T], found "
+                         f"{ee_wrench.shape}")
     return ee_wrench[:, wrench_force_slice(arm)]
 
 

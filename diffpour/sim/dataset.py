@@ -8,9 +8,9 @@ from typing import Any
 
 from diffpour.common.config import to_plain
 from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.common.schema import CAMERAS
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.sim.collect import collect_demonstrations
-from diffpour.sim.pouring_env import CAMERAS
 
 
 def _needs_frames(dataset_path, rgb_shapes) -> bool:

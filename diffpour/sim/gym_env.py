@@ -37,7 +37,8 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from diffpour.sim.pouring_env import ARMS, PouringEnv, PouringEnvConfig
+from diffpour.common.schema import EE_WRENCH_DIM
+from diffpour.sim.pouring_env import PouringEnv, PouringEnvConfig
 
 ENV_ID = "diffpour/DualArmPouring-v0"
 TOP_CAMERA = "camera_0"
@@ -73,7 +74,7 @@ class PouringGymEnv(gymnasium.Env):
         high = np.concatenate([np.full(n_joints, np.inf), np.ones(len(env.grip_act))])
         obs["robot_state"] = spaces.Box(low.astype(np.float32), high.astype(np.float32),
                                         dtype=np.float32)
-        for key, dim in (("joint_torque", len(env.arm_dof)), ("ee_wrench", 6 * len(ARMS)),
+        for key, dim in (("joint_torque", len(env.arm_dof)), ("ee_wrench", EE_WRENCH_DIM),
                          ("object_state", env.object_state().shape[0])):
             obs[key] = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         obs["timestamp"] = spaces.Box(0.0, np.inf, shape=(1,), dtype=np.float64)

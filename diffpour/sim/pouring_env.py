@@ -29,16 +29,15 @@ from dataclasses import dataclass, field
 import mujoco  # the rendering backend (MUJOCO_GL) is chosen in diffpour/__init__.py
 import numpy as np
 
+from diffpour.common import schema
+from diffpour.common.schema import ARMS, CAMERAS  # also the expert's, via this module
 from diffpour.sim.grains import GrainCounts, count_grains
 from diffpour.sim.ik import ArmIK
 from diffpour.sim.scene import GRAIN_PARK_Z, SceneConfig, build_model
 from diffpour.sim.subtasks import SceneState, SubtaskThresholds, SubtaskTracker
 
-ARMS = ("left", "right")
 GRASPED = (("left", "source"), ("right", "target"))  # each arm and the container it grasps
-CAMERAS = ("camera_0", "camera_1", "camera_2")
 FINGER_TRAVEL = 0.025  # [m] per finger, gripper command 1.0
-OBJECT_STATE_DIM = 14  # source pos(3) quat(4), target pos(3) quat(4)
 # Maximum joint speeds of the LBR iiwa 7 R800 (data sheet) [rad/s], A1..A7.
 JOINT_SPEED_LIMITS = np.radians([98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 180.0])
 
@@ -153,12 +152,11 @@ class PouringEnv:
     # -- model indexing -------------------------------------------------------------------
     def _index_model(self) -> None:
         m = self.model
-        jid = [m.joint(f"{arm}/A{i}").id for arm in ARMS for i in range(1, 8)]
+        joints = [f"{arm}/A{i}" for arm in ARMS for i in range(1, schema.JOINTS_PER_ARM + 1)]
+        jid = [m.joint(name).id for name in joints]
         self.arm_qpos = np.array([m.jnt_qposadr[j] for j in jid])
         self.arm_dof = np.array([m.jnt_dofadr[j] for j in jid])
-        self.arm_act = np.array(
-            [m.actuator(f"{arm}/A{i}").id for arm in ARMS for i in range(1, 8)]
-        )
+        self.arm_act = np.array([m.actuator(name).id for name in joints])
         self.grip_act = np.array([m.actuator(f"{arm}/gripper").id for arm in ARMS])
 
         def qadr(joint: str) -> int:
@@ -315,15 +313,16 @@ class PouringEnv:
 
     def _joint_targets(self, action: np.ndarray) -> np.ndarray:
         action = np.asarray(action, dtype=float)
-        if action.shape != (16,):
-            raise ValueError(f"PouringEnv.step: action shape expected (16,), found {action.shape}")
+        if action.shape != (schema.ACTION_DIM,):
+            raise ValueError(f"PouringEnv.step: action shape expected ({schema.ACTION_DIM},), "
+                             f"found {action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError("PouringEnv.step: action contains NaN or Inf")
-        self.gripper_cmd = np.clip(action[14:16], 0.0, 1.0)
+        self.gripper_cmd = np.clip(action[schema.GRIPPERS], 0.0, 1.0)
         self.data.ctrl[self.grip_act] = self.gripper_cmd * FINGER_TRAVEL
         # Targets beyond the joint limits are clipped, as the robot's controller would.
         jr = self.model.jnt_range[self.model.actuator_trnid[self.arm_act, 0]]
-        return np.clip(action[:14], jr[:, 0], jr[:, 1])
+        return np.clip(action[: schema.N_ARM_JOINTS], jr[:, 0], jr[:, 1])
 
     def step(self, action: np.ndarray):
         target = self._joint_targets(action)
@@ -448,9 +447,9 @@ class PouringEnv:
 
     def object_state(self) -> np.ndarray:
         parts = []
-        for name in ("source", "target"):
-            adr = self.obj_qpos[name]
-            parts.append(self.data.qpos[adr : adr + 7])
+        for name in schema.CONTAINERS:
+            adr = self.obj_qpos[name]  # a free joint's qpos: [x y z qw qx qy qz]
+            parts.append(self.data.qpos[adr : adr + schema.POSE_DIM])
         return np.concatenate(parts).astype(np.float32)
 
     def tcp_pose(self, arm: str) -> tuple[np.ndarray, np.ndarray]:
@@ -464,11 +463,12 @@ class PouringEnv:
         jacp = np.zeros((3, m.nv))
         jacr = np.zeros((3, m.nv))
         out = []
-        for k in range(len(ARMS)):
+        for k, arm in enumerate(ARMS):
             mujoco.mj_jacSite(m, d, jacp, jacr, int(self.tcp_site[k]))
-            dofs = self.arm_dof[7 * k : 7 * k + 7]
+            joints = schema.arm_joint_slice(arm)
+            dofs = self.arm_dof[joints]
             jac = np.vstack([jacp[:, dofs], jacr[:, dofs]])
-            out.append(-np.linalg.pinv(jac.T, rcond=1e-3) @ residual[7 * k : 7 * k + 7])
+            out.append(-np.linalg.pinv(jac.T, rcond=1e-3) @ residual[joints])
         return np.concatenate(out)
 
     def robot_state(self) -> np.ndarray:
@@ -476,12 +476,12 @@ class PouringEnv:
 
     def _observe(self) -> dict:
         obs = {name: self.render(name) for name in self.config.cameras}
-        obs["robot_state"] = self.robot_state()
-        obs["joint_torque"] = self._torque.astype(np.float32)
-        obs["ee_wrench"] = self.ee_wrench().astype(np.float32)
+        obs[schema.ROBOT_STATE] = self.robot_state()
+        obs[schema.JOINT_TORQUE] = self._torque.astype(np.float32)
+        obs[schema.EE_WRENCH] = self.ee_wrench().astype(np.float32)
         # Ground truth real data lacks: container poses, for low-dimensional policies.
-        obs["object_state"] = self.object_state()
-        obs["timestamp"] = float(self.data.time)
+        obs[schema.OBJECT_STATE] = self.object_state()
+        obs[schema.TIMESTAMP] = float(self.data.time)
         return obs
 
     def info(self) -> dict:

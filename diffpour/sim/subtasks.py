@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from diffpour.common.schema import ARMS
 from diffpour.sim.grains import GrainCounts
 
 SUBTASKS = ("right_grasp", "left_grasp", "start_pouring", "success")
@@ -33,16 +34,16 @@ class SceneState:
     n_grains: int
     right_holds_target: bool
     left_holds_source: bool
-    gripper_cmd: np.ndarray  # (2,) left, right in [0, 1]
-    finger_travel: np.ndarray  # (2,) left, right [m]; 0 open
+    gripper_cmd: np.ndarray  # (N_GRIPPERS,) in ARMS order, in [0, 1]
+    finger_travel: np.ndarray  # (N_GRIPPERS,) in ARMS order [m]; 0 open
     source_tilt: float  # angle between the source axis and world z [rad]
     source_tilt_rate: float  # [rad/s]
     source_mouth: np.ndarray  # (3,) world
     target_mouth: np.ndarray  # (3,) world
     target_radius: float
     container_force: float  # normal force between source and target [N]
-    arm_q: np.ndarray  # (14,)
-    home_q: np.ndarray  # (14,)
+    arm_q: np.ndarray  # (N_ARM_JOINTS,) as in robot_state (common/schema.py)
+    home_q: np.ndarray  # (N_ARM_JOINTS,)
     # Both fingers touch the container (held or being set down on the table).
     right_grips_target: bool = False
     left_grips_source: bool = False
@@ -121,7 +122,7 @@ class SubtaskTracker:
         failed = False
         holds = {"left": s.left_holds_source, "right": s.right_holds_target}
         grips = {"left": s.left_grips_source, "right": s.right_grips_target}
-        for i, arm in enumerate(("left", "right")):
+        for i, arm in enumerate(ARMS):
             closed = s.gripper_cmd[i] > 0.5
             if holds[arm]:
                 self._held[arm] = True

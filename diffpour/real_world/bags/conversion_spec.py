@@ -7,9 +7,9 @@ what it expects and what it found.
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+from diffpour.common.schema import ARMS, JOINTS_PER_ARM
+
 ACTION_SOURCES = ("auto", "commanded", "next_measured")
-ARMS = ("left", "right")
-ARM_JOINTS = 7
 
 # Keys the config may hold, per section (a typo is refused instead of silently ignored).
 _KEYS = {
@@ -112,9 +112,9 @@ class ConversionSpec:
         if not self.joint_states:
             problems.append("joint_states.topics: expected at least one topic, found none")
         for side, names in (("left", self.left_joint_names), ("right", self.right_joint_names)):
-            if len(names) != ARM_JOINTS or len(set(names)) != ARM_JOINTS:
+            if len(names) != JOINTS_PER_ARM or len(set(names)) != JOINTS_PER_ARM:
                 problems.append(
-                    f"joint_states.{side}_joint_names: expected {ARM_JOINTS} distinct names, "
+                    f"joint_states.{side}_joint_names: expected {JOINTS_PER_ARM} distinct names, "
                     f"found {list(names)}"
                 )
         shared = set(self.left_joint_names) & set(self.right_joint_names)
@@ -278,7 +278,7 @@ def _joint_topics(value, key: str) -> JointTopics:
 def _names(joints: Mapping, name: str) -> tuple[str, ...]:
     key, value = f"joint_states.{name}", joints.get(name)
     if isinstance(value, str) or not isinstance(value, Sequence):
-        raise _fail(key, f"a list of {ARM_JOINTS} joint names", value)
+        raise _fail(key, f"a list of {JOINTS_PER_ARM} joint names", value)
     return tuple(str(name) for name in value)
 
 

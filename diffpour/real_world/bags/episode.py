@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
+from diffpour.common import schema
 from diffpour.real_world.bags.conversion_spec import ConversionSpec, GripperSpec, JointTopics
 from diffpour.real_world.bags.image_decode import IMAGE_MSGTYPES, decode_image
 from diffpour.real_world.bags.joint_signals import (
@@ -48,7 +49,7 @@ def expected_topics(spec: ConversionSpec) -> list[tuple[str, str, tuple[str, ...
     expected += [(t, f"cameras.{key}", IMAGE_MSGTYPES) for key, t in spec.cameras.items()]
     expected.append((spec.left_gripper.topic, "grippers.left.topic", GRIPPER_TYPES))
     expected.append((spec.right_gripper.topic, "grippers.right.topic", GRIPPER_TYPES))
-    for side, topic in zip(("left", "right"), spec.wrench_topics, strict=False):
+    for side, topic in zip(schema.ARMS, spec.wrench_topics, strict=False):
         expected.append((topic, f"wrench.{side}", (WRENCH_STAMPED,)))
     expected += _joint_topics(
         spec.external_torque, "external_torque.topics", tuple(EXTERNAL_TORQUE)
@@ -153,10 +154,10 @@ def _lowdim_fields(
         # Without recorded commands the target of step t is where the robot is at t + 1.
         action = np.concatenate([robot_state[1:], robot_state[-1:]], axis=0)
     data = {
-        "robot_state": robot_state.astype(np.float32),
-        "joint_torque": torques.astype(np.float32),
-        "action": action.astype(np.float32),
-        "timestamp": ticks.astype(np.float64) / 1e9,
+        schema.ROBOT_STATE: robot_state.astype(np.float32),
+        schema.JOINT_TORQUE: torques.astype(np.float32),
+        schema.ACTION: action.astype(np.float32),
+        schema.TIMESTAMP: ticks.astype(np.float64) / 1e9,
     }
     if spec.wrench_topics:
         wrenches = [
@@ -165,10 +166,10 @@ def _lowdim_fields(
             ]
             for topic in spec.wrench_topics
         ]
-        data["ee_wrench"] = np.concatenate(wrenches, axis=1).astype(np.float32)
+        data[schema.EE_WRENCH] = np.concatenate(wrenches, axis=1).astype(np.float32)
     if spec.external_torque:
         external = joints(spec.external_torque, "external_torque.topics", EXTERNAL_TORQUE)
-        data["external_torque"] = external.astype(np.float32)
+        data[schema.EXTERNAL_TORQUE] = external.astype(np.float32)
     return data
 
 

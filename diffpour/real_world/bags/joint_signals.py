@@ -10,7 +10,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from diffpour.real_world.bags.conversion_spec import ARM_JOINTS, ARMS, ConversionSpec, JointTopics
+from diffpour.common.schema import ARMS, JOINTS_PER_ARM, N_ARM_JOINTS
+from diffpour.real_world.bags.conversion_spec import ConversionSpec, JointTopics
 from diffpour.real_world.bags.reader import (
     FLOAT64_MULTI_ARRAY,
     JOINT_STATE,
@@ -47,7 +48,7 @@ def gather_joints(
 
     ``key`` is the config key that names ``source`` (for messages).
     """
-    out = np.empty((len(ticks), 2 * ARM_JOINTS), dtype=np.float64)
+    out = np.empty((len(ticks), N_ARM_JOINTS), dtype=np.float64)
     rows: dict[str, np.ndarray] = {}  # nearest message per tick, once per topic
     for index, arm in enumerate(ARMS):
         topic_samples = [samples[topic] for topic in source.for_arm(arm)]
@@ -67,7 +68,7 @@ def gather_joints(
                 rows[found.topic] = nearest_indices(
                     found.stamps, ticks, spec.max_gap_s, found.topic
                 )
-            out[:, index * ARM_JOINTS + joint] = found.fields[fields[found.msgtype]][
+            out[:, index * JOINTS_PER_ARM + joint] = found.fields[fields[found.msgtype]][
                 rows[found.topic], column
             ]
     return out
@@ -129,15 +130,15 @@ def _by_position(
 ) -> list[Column]:
     index = ARMS.index(arm)
     if source.per_arm:
-        samples, offset, width_ok = topic_samples[0], 0, ARM_JOINTS
-        expected = f"{ARM_JOINTS} for the {arm} arm"
+        samples, offset, width_ok = topic_samples[0], 0, JOINTS_PER_ARM
+        expected = f"{JOINTS_PER_ARM} for the {arm} arm"
     elif len(topic_samples) in (1, 2):
         # One topic with both arms, or a list of two: left, then right.
         two = len(topic_samples) == 2
         samples = topic_samples[index if two else 0]
-        offset = 0 if two else index * ARM_JOINTS
-        width_ok = ARM_JOINTS if two else 2 * ARM_JOINTS
-        expected = f"{2 * ARM_JOINTS} on one topic or {ARM_JOINTS} on each of two"
+        offset = 0 if two else index * JOINTS_PER_ARM
+        width_ok = JOINTS_PER_ARM if two else N_ARM_JOINTS
+        expected = f"{N_ARM_JOINTS} on one topic or {JOINTS_PER_ARM} on each of two"
     else:
         raise BagConfigError(
             f"bag {bag}: {key}: topics without joint names need one topic for both arms or "
@@ -148,4 +149,4 @@ def _by_position(
         raise BagConfigError(
             f"bag {bag}: {key}: {samples.topic} carries {width} values; expected {expected}"
         )
-    return [(samples, offset + joint) for joint in range(ARM_JOINTS)]
+    return [(samples, offset + joint) for joint in range(JOINTS_PER_ARM)]

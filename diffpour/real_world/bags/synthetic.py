@@ -17,12 +17,19 @@ import cv2
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
+from diffpour.common.schema import (
+    ARMS,
+    EE_WRENCH_DIM,
+    JOINTS_PER_ARM,
+    N_ARM_JOINTS,
+    arm_joint_slice,
+    wrench_slice,
+)
 from diffpour.real_world.bags.ros_types import LBR_STATE, typestore
 
-ARM_JOINTS = 7
-LEFT_JOINT_NAMES = tuple(f"left_A{i}" for i in range(1, ARM_JOINTS + 1))
-RIGHT_JOINT_NAMES = tuple(f"right_A{i}" for i in range(1, ARM_JOINTS + 1))
-LBR_JOINT_NAMES = tuple(f"lbr_A{i}" for i in range(1, ARM_JOINTS + 1))  # each namespaced arm
+LEFT_JOINT_NAMES = tuple(f"left_A{i}" for i in range(1, JOINTS_PER_ARM + 1))
+RIGHT_JOINT_NAMES = tuple(f"right_A{i}" for i in range(1, JOINTS_PER_ARM + 1))
+LBR_JOINT_NAMES = tuple(f"lbr_A{i}" for i in range(1, JOINTS_PER_ARM + 1))  # each namespaced arm
 LBR_GRIPPER_JOINT = "gripper"  # the joint name of both namespaced grippers
 CONTROLLER_CLOCK_OFFSET_S = -1_600_000_000.0  # the KUKA controller's clock against ROS time
 DEFAULT_CAMERA_TOPICS = {
@@ -37,7 +44,7 @@ _STORAGES = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
 def joint_positions(t: np.ndarray) -> np.ndarray:
     """Joint angles [rad] of the 14 joints at ``t`` seconds after the recording starts."""
     t = np.asarray(t, dtype=np.float64)[..., None]
-    j = np.arange(2 * ARM_JOINTS)
+    j = np.arange(N_ARM_JOINTS)
     return 0.1 * j - 0.6 + 0.4 * np.sin(0.8 * t + 0.5 * j)
 
 
@@ -49,7 +56,7 @@ def commanded_positions(t: np.ndarray) -> np.ndarray:
 def joint_efforts(t: np.ndarray) -> np.ndarray:
     """Joint torques [Nm]: joint j reports ``t + 10 j``, so each sample names its own time."""
     t = np.asarray(t, dtype=np.float64)[..., None]
-    return t + 10.0 * np.arange(2 * ARM_JOINTS)
+    return t + 10.0 * np.arange(N_ARM_JOINTS)
 
 
 def gripper_commands(t: np.ndarray) -> np.ndarray:
@@ -61,7 +68,7 @@ def gripper_commands(t: np.ndarray) -> np.ndarray:
 def wrenches(t: np.ndarray) -> np.ndarray:
     """(left Fx..Tz, right Fx..Tz): component k reports ``t + 100 k``."""
     t = np.asarray(t, dtype=np.float64)[..., None]
-    return t + 100.0 * np.arange(12)
+    return t + 100.0 * np.arange(EE_WRENCH_DIM)
 
 
 def frame_level(frame_index: int | np.ndarray) -> int | np.ndarray:
@@ -217,7 +224,8 @@ def write_synthetic_bag(
     if lbr_namespaces or per_arm_joint_states:
         # One JointState topic per arm: under the lbr stack's namespaces both arms use the
         # same joint names (and publish their own state), otherwise each arm its own names.
-        for side, columns in (("left", slice(0, 7)), ("right", slice(7, 14))):
+        for side in ARMS:
+            columns = arm_joint_slice(side)
             prefix = f"/{side}/lbr" if lbr_namespaces else f"/{side}"
             arm_names = LBR_JOINT_NAMES if lbr_namespaces else names[columns]
             schedule(
@@ -274,7 +282,7 @@ def write_synthetic_bag(
             0.0015,
             lambda s, i: joint_state(s, names, [], -joint_efforts(seconds(s))),
         )
-    for side_index, side in enumerate(("left", "right")):
+    for side_index, side in enumerate(ARMS):
         if gripper_type == "float64":
             make = lambda s, i, k=side_index: types["std_msgs/msg/Float64"](  # noqa: E731
                 data=float(gripper_commands(seconds(s))[k])
@@ -297,7 +305,7 @@ def write_synthetic_bag(
                 f"/{side}/wrench",
                 wrench_rate_hz,
                 0.002,
-                lambda s, i, k=side_index: _wrench_msg(types, header(s), wrenches(seconds(s)), k),
+                lambda s, i, a=side: _wrench_msg(types, header(s), wrenches(seconds(s)), a),
             )
     for number, (topic, fmt) in enumerate(zip(camera_topics.values(), image_formats, strict=True)):
 
@@ -351,16 +359,16 @@ def _lbr_state(types, stamp: int, t: float, columns: slice):
         measured_joint_position=seven(joint_positions(t)),
         commanded_joint_position=seven(commanded_positions(t)),
         measured_torque=seven(joint_efforts(t)),
-        commanded_torque=np.zeros(ARM_JOINTS),
+        commanded_torque=np.zeros(JOINTS_PER_ARM),
         external_torque=seven(-joint_efforts(t)),
         ipo_joint_position=seven(commanded_positions(t)),
         tracking_performance=1.0,
     )
 
 
-def _wrench_msg(types, header, values: np.ndarray, side_index: int):
-    arm = values[6 * side_index : 6 * side_index + 6]
-    force, torque = arm[:3], arm[3:]
+def _wrench_msg(types, header, values: np.ndarray, arm: str):
+    wrench = values[wrench_slice(arm)]
+    force, torque = wrench[:3], wrench[3:]
     vector = types["geometry_msgs/msg/Vector3"]
     return types["geometry_msgs/msg/WrenchStamped"](
         header=header,

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from diffpour.common import schema
+
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000  # files per chunk folder
 DATA_FILES_SIZE_IN_MB = 100
@@ -56,27 +58,21 @@ CAMERA_PREFIX = "observation.images."
 # diffpour key -> LeRobot feature. LeRobot feeds every ``observation.*`` feature to a policy,
 # so only observations get that prefix.
 NAMES = {
-    "robot_state": "observation.state",
-    "joint_torque": "observation.effort",  # ALOHA's name for the measured joint torque
-    "external_torque": "observation.external_torque",
-    "ee_wrench": "observation.ee_wrench",
-    "action": "action",
-    "timestamp": "recorded_timestamp",
+    schema.ROBOT_STATE: "observation.state",
+    schema.JOINT_TORQUE: "observation.effort",  # ALOHA's name for the measured joint torque
+    schema.EXTERNAL_TORQUE: "observation.external_torque",
+    schema.EE_WRENCH: "observation.ee_wrench",
+    schema.ACTION: "action",
+    schema.TIMESTAMP: "recorded_timestamp",
 }
-
-
-def _per_arm(signals: Sequence[str]) -> list[str]:
-    return [f"{arm}_{s}" for arm in ("left", "right") for s in signals]
-
-
-_JOINTS = _per_arm([f"q{j}" for j in range(1, 8)]) + ["left_gripper", "right_gripper"]
-# The per-dimension names LeRobot shows for diffpour's vectors (the kuka_pouring schema).
+# The per-dimension names LeRobot shows for diffpour's vectors.
 VECTOR_NAMES = {
-    "robot_state": _JOINTS,
-    "action": _JOINTS,
-    "joint_torque": _per_arm([f"tau{j}" for j in range(1, 8)]),
-    "external_torque": _per_arm([f"tau{j}" for j in range(1, 8)]),
-    "ee_wrench": _per_arm(["fx", "fy", "fz", "tx", "ty", "tz"]),
+    schema.ROBOT_STATE: list(schema.ROBOT_STATE_NAMES),
+    schema.ACTION: list(schema.ACTION_NAMES),
+    schema.JOINT_TORQUE: list(schema.TORQUE_NAMES),
+    schema.EXTERNAL_TORQUE: list(schema.TORQUE_NAMES),
+    schema.EE_WRENCH: [f"{arm}_{c}" for arm in schema.ARMS
+                       for c in ("fx", "fy", "fz", "tx", "ty", "tz")],
 }
 
 

@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
@@ -24,8 +25,24 @@ def test_the_task_configs_give_the_schemas_dimensions(task):
     assert meta.action.joint_dims == schema.N_ARM_JOINTS
 
 
-def test_the_collector_records_the_simulators_step_keys():
-    assert collect.STEP_KEYS_INT == schema.SIM_STEP_KEYS
+def test_the_collector_stacks_steps_into_the_schemas_keys_and_sizes():
+    step = {
+        schema.ROBOT_STATE: np.zeros(schema.ROBOT_STATE_DIM),
+        schema.JOINT_TORQUE: np.zeros(schema.N_ARM_JOINTS),
+        schema.EE_WRENCH: np.zeros(schema.EE_WRENCH_DIM),
+        schema.ACTION: np.zeros(schema.ACTION_DIM),
+        schema.OBJECT_STATE: np.zeros(schema.OBJECT_STATE_DIM),
+        schema.TIMESTAMP: 0.1,
+        schema.CAMERAS[0]: np.zeros((4, 6, 3)),
+        **{key: 1 for key in schema.SIM_STEP_KEYS},
+    }
+    data = collect.episode_arrays([step, step, step], cameras=schema.CAMERAS[:1])
+    assert data[schema.ACTION].shape == (3, schema.ACTION_DIM)
+    assert data[schema.OBJECT_STATE].shape == (3, schema.OBJECT_STATE_DIM)
+    assert data[schema.CAMERAS[0]].dtype == np.uint8
+    assert data[schema.TIMESTAMP].dtype == np.float64
+    for key in schema.SIM_STEP_KEYS:
+        assert data[key].dtype == np.int32, key
 
 
 def test_columns_follow_the_arm_order():

@@ -25,15 +25,15 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from diffpour.common import schema
 from diffpour.common.replay_buffer import ReplayBuffer
 
 ATTRS_KEY = "sim_collection"
 # Raised whenever a change to the simulator or the expert changes the demonstrations, so a
 # store never mixes episodes of two versions.
 SIM_VERSION = 4
-STEP_KEYS_INT = (
-    "phase", "grains_source", "grains_target", "grains_spilled", "grains_flight"
-)
+FLOAT_KEYS = (schema.ROBOT_STATE, schema.JOINT_TORQUE, schema.EE_WRENCH, schema.ACTION,
+              schema.OBJECT_STATE)
 
 _worker_env = None
 
@@ -41,14 +41,11 @@ _worker_env = None
 def episode_arrays(steps: list[dict], cameras) -> dict[str, np.ndarray]:
     """Stacks an expert episode's per-step dicts into the dataset schema."""
     data = {cam: np.stack([s[cam] for s in steps]).astype(np.uint8) for cam in cameras}
-    data["robot_state"] = np.stack([s["robot_state"] for s in steps]).astype(np.float32)
-    data["joint_torque"] = np.stack([s["joint_torque"] for s in steps]).astype(np.float32)
-    data["ee_wrench"] = np.stack([s["ee_wrench"] for s in steps]).astype(np.float32)
-    data["action"] = np.stack([s["action"] for s in steps]).astype(np.float32)
-    data["timestamp"] = np.array([s["timestamp"] for s in steps], dtype=np.float64)
-    for key in STEP_KEYS_INT:
+    for key in FLOAT_KEYS:
+        data[key] = np.stack([s[key] for s in steps]).astype(np.float32)
+    data[schema.TIMESTAMP] = np.array([s[schema.TIMESTAMP] for s in steps], dtype=np.float64)
+    for key in schema.SIM_STEP_KEYS:
         data[key] = np.array([s[key] for s in steps], dtype=np.int32)
-    data["object_state"] = np.stack([s["object_state"] for s in steps]).astype(np.float32)
     return data
 
 

@@ -37,6 +37,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from diffpour.common.cli import parse_path_and_options, run_command
 from diffpour.common.codecs import is_image_array
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.info import _rate
@@ -58,7 +59,6 @@ from diffpour.dataset.lerobot_format import (
     chunk_file,
     fresh_output_dir,
     lerobot_name,
-    parse_command_line,
     stats_to_json,
     vector_stats,
 )
@@ -390,31 +390,25 @@ class _VideoSeries:
 
 
 # ------------------------------------------------------------------------------ command line
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or any(a in ("-h", "--help") for a in argv):
-        print(__doc__.strip())
-        return 0 if argv else 2
-    try:
-        store, options, _ = parse_command_line(argv, OPTIONS)
-        if "out" not in options:
-            raise LeRobotFormatError("give the output directory: out=DIR")
-        if "fps" in options:
-            try:
-                options["fps"] = int(options["fps"])
-            except ValueError:
-                raise LeRobotFormatError(
-                    f"fps must be a whole number, found {options['fps']!r}") from None
-        written = export_lerobot(store, **options)
-    except (FileNotFoundError, ValueError, KeyError) as err:  # not a store, codec, request
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"lerobot_export: error: {message}", file=sys.stderr)
-        return 2
+def _export_command(argv: list[str]) -> str:
+    store, options, _ = parse_path_and_options(argv, OPTIONS)
+    if "out" not in options:
+        raise LeRobotFormatError("give the output directory: out=DIR")
+    if "fps" in options:
+        try:
+            options["fps"] = int(options["fps"])
+        except ValueError:
+            raise LeRobotFormatError(
+                f"fps must be a whole number, found {options['fps']!r}") from None
+    written = export_lerobot(store, **options)
     rate = written["frames"] / written["seconds"] if written["seconds"] > 0 else math.inf
-    print(f"wrote {written['path']}: {written['episodes']} episodes, {written['frames']} frames "
-          f"at {written['fps']} fps, {len(written['videos'])} videos ({written['seconds']:.1f} s, "
-          f"{rate:.0f} frames/s)")
-    return 0
+    return (f"wrote {written['path']}: {written['episodes']} episodes, {written['frames']} "
+            f"frames at {written['fps']} fps, {len(written['videos'])} videos "
+            f"({written['seconds']:.1f} s, {rate:.0f} frames/s)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command("lerobot_export", __doc__, argv, _export_command)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -187,30 +187,6 @@ def stats_to_json(stats: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, di
 
 
 # ------------------------------------------------------------------------- command lines
-def parse_command_line(
-    argv: Sequence[str], options: Sequence[str], prefix: str | None = None
-) -> tuple[str, dict[str, str], dict[str, str]]:
-    """``PATH key=value ...`` into the path, the options and the ``<prefix>.<name>=value``
-    entries (name -> value); an unknown key is refused."""
-    paths = [a for a in argv if "=" not in a]
-    if len(paths) != 1:
-        raise LeRobotFormatError(f"give one input path, found {len(paths)}: {paths}")
-    given: dict[str, str] = {}
-    prefixed: dict[str, str] = {}
-    for arg in argv:
-        if "=" not in arg:
-            continue
-        key, value = arg.split("=", 1)
-        if prefix and key.startswith(prefix + ".") and len(key) > len(prefix) + 1:
-            prefixed[key[len(prefix) + 1:]] = value
-        elif key in options:
-            given[key] = value
-        else:
-            known = [*options, f"{prefix}.<name>"] if prefix else list(options)
-            raise LeRobotFormatError(f"unknown option {key!r}; options: {', '.join(known)}")
-    return paths[0], given, prefixed
-
-
 def fresh_output_dir(out: Path) -> Path:
     """The hidden directory a new output is built in, beside ``out``, renamed to it when
     complete (so a failed run leaves nothing at ``out``)."""

@@ -42,6 +42,7 @@ import pyarrow.parquet as pq
 import yaml
 from tqdm import tqdm
 
+from diffpour.common.cli import parse_path_and_options, run_command
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.lerobot_format import (
     BOOKKEEPING,
@@ -50,7 +51,6 @@ from diffpour.dataset.lerobot_format import (
     LeRobotFormatError,
     diffpour_name,
     fresh_output_dir,
-    parse_command_line,
     read_info,
 )
 
@@ -370,25 +370,19 @@ class _VideoReader:
 
 
 # ------------------------------------------------------------------------------ command line
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or any(a in ("-h", "--help") for a in argv):
-        print(__doc__.strip())
-        return 0 if argv else 2
-    try:
-        source, options, overrides = parse_command_line(argv, OPTIONS, prefix="map")
-        if "out" not in options:
-            raise LeRobotFormatError("give the output store: out=STORE")
-        mapping = load_mapping(options["mapping"]) if options.get("mapping") else None
-        done = import_lerobot(source, options["out"], mapping, overrides)
-    except (FileNotFoundError, ValueError, KeyError) as err:  # not a dataset, bad mapping
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"lerobot_import: error: {message}", file=sys.stderr)
-        return 2
+def _import_command(argv: list[str]) -> str:
+    source, options, overrides = parse_path_and_options(argv, OPTIONS, prefix="map")
+    if "out" not in options:
+        raise LeRobotFormatError("give the output store: out=STORE")
+    mapping = load_mapping(options["mapping"]) if options.get("mapping") else None
+    done = import_lerobot(source, options["out"], mapping, overrides)
     verb = "appended to" if done["appended"] else "wrote"
-    print(f"{verb} {done['path']}: {done['episodes']} episodes, {done['frames']} frames, keys "
-          f"{', '.join(done['keys'])} ({done['seconds']:.1f} s)")
-    return 0
+    return (f"{verb} {done['path']}: {done['episodes']} episodes, {done['frames']} frames, "
+            f"keys {', '.join(done['keys'])} ({done['seconds']:.1f} s)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command("lerobot_import", __doc__, argv, _import_command)
 
 
 if __name__ == "__main__":

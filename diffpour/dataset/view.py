@@ -28,6 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from diffpour.common.cli import parse_path_and_options, run_command
 from diffpour.common.codecs import is_image_array
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.common.schema import (
@@ -339,15 +340,7 @@ def write_episode_video(
 # ------------------------------------------------------------------------------ command line
 def parse_options(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
     """``PATH key=value ...`` into the path and the keyword arguments of write_episode_video."""
-    paths = [a for a in argv if "=" not in a]
-    pairs = [a.split("=", 1) for a in argv if "=" in a]
-    if len(paths) != 1:
-        raise ViewError(f"give one store path, found {len(paths)}: {paths}")
-    options: dict[str, Any] = {}
-    for key, value in pairs:
-        if key not in OPTIONS:
-            raise ViewError(f"unknown option {key!r}; options: {', '.join(OPTIONS)}")
-        options[key] = value
+    path, options, _ = parse_path_and_options(argv, OPTIONS)
     if "episode" not in options:
         raise ViewError("give the episode: episode=N")
     try:
@@ -363,23 +356,16 @@ def parse_options(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
         options["cameras"] = [c for c in options["cameras"].split(",") if c]
         if not options["cameras"]:
             raise ViewError("cameras= names no key")
-    return paths[0], options
+    return path, options
+
+
+def _view_command(argv: list[str]) -> str:
+    path, options = parse_options(argv)
+    return _summary(write_episode_video(path, **options))
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or any(a in ("-h", "--help") for a in argv):
-        print(__doc__.strip())
-        return 0 if argv else 2
-    try:
-        path, options = parse_options(argv)
-        written = write_episode_video(path, **options)
-    except (FileNotFoundError, ValueError, KeyError) as err:  # not a store, codec, request
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"view: error: {message}", file=sys.stderr)
-        return 2
-    print(_summary(written))
-    return 0
+    return run_command("view", __doc__, argv, _view_command)
 
 
 def _summary(written: Mapping[str, Any]) -> str:

@@ -65,6 +65,10 @@ policy:
   # per call, as at the policy server (it builds the policy from this config); rollouts that
   # step n_action_steps >= n_obs_steps between calls gain nothing.
   cache_frames: false
+  # Training-time Gaussian noise on low-dim inputs, {key: std} in normalised units ([-1, 1]
+  # spans the training data), e.g. {robot_state: 0.05}: the study's remedy for a policy
+  # that follows the joint state's motion and ignores the objects. Empty: none.
+  obs_noise: {}
 
 ema:
   _target_: diffpour.model.diffusion.ema_model.EMAModel

@@ -82,6 +82,7 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         cond_predict_scale: bool = True,
         action_representation: str = "absolute",
         cache_frames: bool = False,
+        obs_noise: Mapping[str, float] | None = None,
     ):
         super().__init__()
         self.action_representation = action_representation
@@ -106,6 +107,7 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
             key: tuple(int(v) for v in meta["shape"]) for key, meta in shape_meta["obs"].items()
         }
         self.rgb_keys = [k for k, m in shape_meta["obs"].items() if m.get("type") == "rgb"]
+        self.obs_noise = self._check_obs_noise(obs_noise or {})
         self.action_dim = action_shape[0]
         self.horizon = horizon
         self.n_action_steps = n_action_steps
@@ -131,6 +133,17 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         self.frame_cache = FrameFeatureCache() if cache_frames else None
 
     # ------------------------------------------------------------------ setup
+    def _check_obs_noise(self, obs_noise: Mapping[str, float]) -> dict[str, float]:
+        noise = {str(k): float(v) for k, v in obs_noise.items()}
+        for key, std in noise.items():
+            if key not in self.obs_shapes or key in self.rgb_keys:
+                low_dim = [k for k in self.obs_shapes if k not in self.rgb_keys]
+                raise ValueError(f"policy.obs_noise: '{key}' is not a low-dim observation of "
+                                 f"this policy (low-dim keys: {low_dim})")
+            if not std >= 0.0:
+                raise ValueError(f"policy.obs_noise['{key}'] must be >= 0, found {std}")
+        return noise
+
     def _check_steps(self, steps: int | None) -> int:
         steps = self.num_train_timesteps if steps is None else int(steps)
         if not 1 <= steps <= self.num_train_timesteps:
@@ -211,6 +224,18 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         flat = {k: v.reshape(batch * steps, *v.shape[2:]) for k, v in nobs.items()}
         features = self.obs_encoder(flat)
         return features.reshape(batch, -1)
+
+    def _add_obs_noise(self, nobs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Training only: Gaussian noise on the named low-dim inputs (normalised units, where
+        [-1, 1] spans the training data), each step drawn apart. Noise on the joint state and
+        its history hides the motion already under way, which in scripted demonstrations
+        predicts the next targets so well that the policy otherwise learns to continue it and
+        ignore where the containers are."""
+        for key, std in self.obs_noise.items():
+            if std > 0.0:
+                x = nobs[key]
+                nobs[key] = x + std * batch_shard.randn(x.shape, device=x.device).to(x.dtype)
+        return nobs
 
     def _inference_cond(self, nobs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         # Random crops in training mode: every call encodes afresh.
@@ -299,7 +324,7 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         obs = self._select_obs(batch["obs"], last=False, where="batch['obs']")
         bsz = next(iter(obs.values())).shape[0]
         self._check_action(batch["action"], bsz)
-        nobs = self.normalizer.normalize(obs)
+        nobs = self._add_obs_noise(self.normalizer.normalize(obs))
         action = batch["action"]
         if self.relative_dims:
             action = to_relative(action, obs[STATE_KEY][:, -1], self.relative_dims)

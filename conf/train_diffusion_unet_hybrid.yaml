@@ -67,8 +67,8 @@ policy:
   cache_frames: false
   # Training-time Gaussian noise on low-dim inputs, {key: std} in normalised units ([-1, 1]
   # spans the training data), e.g. {robot_state: 0.05}: the study's remedy for a policy
-  # that follows the joint state's motion and ignores the objects. Empty: none.
-  obs_noise: {}
+  # that follows the joint state's motion and ignores the objects. null: none.
+  obs_noise: null
 
 ema:
   _target_: diffpour.model.diffusion.ema_model.EMAModel

@@ -7,6 +7,7 @@ stderr and exit code 2, so that a script calling it can tell a bad request from 
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -19,14 +20,16 @@ def parse_path_and_options(
     argv: Sequence[str], options: Sequence[str], prefix: str | None = None
 ) -> tuple[str, dict[str, str], dict[str, str]]:
     """``PATH key=value ...`` into the path, the options and the ``<prefix>.<name>=value``
-    entries (name -> value)."""
-    paths = [a for a in argv if "=" not in a]
+    entries (name -> value). An argument naming an existing file or directory is the path
+    even if it holds a '=' (checkpoints are named ``epoch=0015-...``)."""
+    is_path = {a: "=" not in a or os.path.exists(a) for a in argv}
+    paths = [a for a in argv if is_path[a]]
     if len(paths) != 1:
         raise CommandLineError(f"give one input path, found {len(paths)}: {paths}")
     given: dict[str, str] = {}
     prefixed: dict[str, str] = {}
     for arg in argv:
-        if "=" not in arg:
+        if is_path[arg]:
             continue
         key, value = arg.split("=", 1)
         if prefix and key.startswith(prefix + ".") and len(key) > len(prefix) + 1:

@@ -7,48 +7,16 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 
-from diffpour.common.config import to_plain
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.common.sampler import SequenceSampler, downsample_mask, get_val_mask
 from diffpour.dataset.base_dataset import BaseImageDataset
-from diffpour.dataset.derived_obs import derived_observation, is_derived
-from diffpour.dataset.shape_meta import check_finite, parse_shape_meta, validate_against_shape_meta
-from diffpour.force.gravity import check_torque_representation, tool_model, torque_observation
-from diffpour.force.tool import parse_tools
-from diffpour.model.common.action_representation import (
-    STATE_KEY,
-    check_action_representation,
-    to_relative,
-)
+from diffpour.dataset.shape_meta import check_finite, validate_against_shape_meta
+from diffpour.model.common.action_representation import STATE_KEY, to_relative
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
-
-RGB_DTYPES = ("float32", "uint8")
-_INV_255 = np.float32(1.0 / 255.0)
-
-
-def frames_to_tensor(
-    frames: np.ndarray, hw: tuple[int, int], dtype: str = "float32"
-) -> torch.Tensor:
-    """(K, H', W', C) uint8 -> (K, C, H, W) float32 in [0, 1] (or uint8 0..255 with
-    ``dtype="uint8"``), resized when the stored size differs."""
-    h, w = hw
-    if frames.shape[1:3] != (h, w):
-        shrink = frames.shape[1] > h or frames.shape[2] > w
-        interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
-        frames = np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
-        if frames.ndim == 3:  # cv2 drops a single channel
-            frames = frames[..., None]
-    # numpy, single-threaded: torch's threaded copy only adds contention in loader workers.
-    chw = np.ascontiguousarray(frames.transpose(0, 3, 1, 2))
-    if dtype == "uint8":
-        return torch.from_numpy(chw)
-    out = np.empty(chw.shape, dtype=np.float32)
-    np.multiply(chw, _INV_255, out=out)
-    return torch.from_numpy(out)
+from diffpour.policy.obs_adapter import RGB_DTYPES, ObservationAdapter
 
 
 class PouringImageDataset(BaseImageDataset):
@@ -70,6 +38,10 @@ class PouringImageDataset(BaseImageDataset):
 
     ``tool``: the tool on each flange for the gravity model of the residual torque,
     ``{left: ..., right: ...}`` as in ``diffpour.force.tool`` (None: the simulator's grippers).
+
+    ``obs_adapter`` (:class:`~diffpour.policy.obs_adapter.ObservationAdapter`) turns the
+    stored steps into the policy's observations; the rollouts and the policy server use the
+    same one, and the workspace saves it with the policy.
     """
 
     def __init__(
@@ -90,17 +62,21 @@ class PouringImageDataset(BaseImageDataset):
         tool: Mapping[str, Any] | None = None,
     ):
         super().__init__()
-        check_torque_representation(torque_representation, f"dataset {dataset_path}: ")
-        self.tool = None if tool is None else parse_tools(tool, f"dataset {dataset_path}: tool")
-        self.relative_dims = check_action_representation(
-            action_representation, shape_meta, f"dataset {dataset_path}: "
-        )
         if rgb_dtype not in RGB_DTYPES:
             raise ValueError(f"rgb_dtype must be one of {RGB_DTYPES}, found {rgb_dtype!r}")
         if n_obs_steps < 1 or n_obs_steps > horizon:
             raise ValueError(f"n_obs_steps must be in [1, horizon={horizon}], found {n_obs_steps}")
+        try:
+            # The policy's observation, built the same way at run time (rollouts, server).
+            self.obs_adapter = ObservationAdapter(
+                shape_meta, n_obs_steps, torque_representation, tool, action_representation
+            )
+        except ValueError as err:
+            raise ValueError(f"dataset {dataset_path}: {err}") from None
+        adapter = self.obs_adapter
+        self.relative_dims = adapter.relative_dims
         self.dataset_path = str(dataset_path)
-        self.shape_meta = to_plain(shape_meta)
+        self.shape_meta = adapter.shape_meta
         self.horizon = int(horizon)
         self.n_obs_steps = int(n_obs_steps)
         self.n_action_steps = int(n_action_steps)
@@ -110,18 +86,18 @@ class PouringImageDataset(BaseImageDataset):
         self.rgb_dtype = rgb_dtype
         self.seed = seed
 
-        specs, self.action_shape = parse_shape_meta(self.shape_meta)
+        specs = adapter.specs
+        self.action_shape = tuple(adapter.shape_meta["action"]["shape"])
         self.rgb_keys = [s.key for s in specs if s.type == "rgb"]
         self.low_dim_keys = [s.key for s in specs if s.type == "low_dim"]
-        self.rgb_hw = {s.key: (s.shape[1], s.shape[2]) for s in specs if s.type == "rgb"}
 
         on_disk = ReplayBuffer.open(self.dataset_path, mode="r")
         validate_against_shape_meta(on_disk, specs, self.action_shape, self.dataset_path)
-        residual = torque_representation == "residual" and "joint_torque" in self.low_dim_keys
-        derived = [k for k in self.low_dim_keys if is_derived(k) and k not in on_disk]
-        stored = [k for k in self.low_dim_keys if k not in derived]
+        # A derived key the store holds is read as stored; the adapter computes the others.
+        stored = [k for k in self.low_dim_keys if k in on_disk]
+        needs_state = adapter.needs_state(stored)
         keys = self.rgb_keys + stored + ["action"]
-        if (residual or derived) and STATE_KEY not in keys:
+        if needs_state and STATE_KEY not in keys:
             if STATE_KEY not in on_disk:
                 raise ValueError(
                     f"dataset {self.dataset_path}: torque_representation='residual' needs "
@@ -135,16 +111,13 @@ class PouringImageDataset(BaseImageDataset):
         self._low_dim = {k: np.asarray(self.replay_buffer[k][:]) for k in stored}
         self._low_dim["action"] = np.asarray(self.replay_buffer["action"][:])
         check_finite(self.replay_buffer, list(self._low_dim), self.dataset_path, self._low_dim)
-        state = self._low_dim.get(STATE_KEY)
-        if state is None and (residual or derived):
-            state = np.asarray(self.replay_buffer[STATE_KEY][:])
-        for key in derived:
-            self._low_dim[key] = derived_observation(key, state)
-        if residual:
-            # tau_raw - tau_grav(q): what the held load and contacts add to the torque.
-            self._low_dim["joint_torque"] = torque_observation(
-                state, self._low_dim["joint_torque"], "residual", tool_model(self.tool)
-            )
+        if needs_state:
+            raw = {k: self._low_dim[k] for k in stored}
+            if STATE_KEY not in raw:
+                raw[STATE_KEY] = np.asarray(self.replay_buffer[STATE_KEY][:])
+            # Every step at once: the derived keys and the torque the policy observes.
+            observed = self.obs_adapter.observe(raw)
+            self._low_dim.update({k: observed[k] for k in self.low_dim_keys})
 
         n_episodes = self.replay_buffer.n_episodes
         if n_episodes == 0:
@@ -208,11 +181,7 @@ class PouringImageDataset(BaseImageDataset):
 
     def __getitem__(self, idx: int) -> dict[str, Any]:
         sample = self.sampler.sample_sequence(idx)
-        obs = {
-            k: frames_to_tensor(sample[k], self.rgb_hw[k], self.rgb_dtype) for k in self.rgb_keys
-        }
-        for key in self.low_dim_keys:
-            obs[key] = torch.from_numpy(sample[key].astype(np.float32, copy=False))
+        obs = self.obs_adapter.window_tensors(sample, self.rgb_dtype)
         action = torch.from_numpy(sample["action"].astype(np.float32, copy=False))
         return {"obs": obs, "action": action}
 

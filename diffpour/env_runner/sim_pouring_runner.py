@@ -8,7 +8,9 @@ steps at the start of its chunk.
 
 Rendered frames go through the codec the training frames were stored with
 (``frame_codec``: JPEG, the collection's default), so the policy sees the same compression
-artefacts in rollouts as in training.
+artefacts in rollouts as in training. The rest of the observation (derived keys, the torque
+representation, the history padded at an episode's start, the batch of tensors) is built by
+the policy's :class:`~diffpour.policy.obs_adapter.ObservationAdapter`, as in training.
 
 With ``safety`` enabled (the robot's action filter, conf/safety/iiwa7.yaml, at the
 simulator's control rate), every executed target passes the filter first, as it would on the
@@ -42,14 +44,11 @@ from diffpour.analysis.subtask_report import (
 from diffpour.common.action_safety import ActionSafetyConfig, ActionSafetyFilter, combine_reports
 from diffpour.common.codecs import jpeg_codec
 from diffpour.common.schema import CAMERAS, GRIPPERS
-from diffpour.dataset.derived_obs import derived_observation, is_derived
-from diffpour.dataset.pouring_image_dataset import frames_to_tensor
-from diffpour.dataset.shape_meta import parse_shape_meta
 from diffpour.env_runner.base_runner import BaseRunner
 from diffpour.env_runner.env_workers import EnvWorkerPool
 from diffpour.env_runner.grasp_diagnostics import GraspTrace
 from diffpour.env_runner.grasp_diagnostics import summarize as summarize_grasps
-from diffpour.force.gravity import check_torque_representation, torque_observation
+from diffpour.policy.obs_adapter import ObservationAdapter, ObservationHistory
 
 VIDEO_KEYS = CAMERAS
 FRAME_CODECS = {"jpeg": jpeg_codec, "none": None}
@@ -66,7 +65,7 @@ def make_pouring_env(**env_kwargs):
 class _Trial:
     index: int
     seed: int
-    history: deque
+    history: ObservationHistory
     record: bool
     steps: int = 0
     latencies_s: list[float] = field(default_factory=list)
@@ -95,6 +94,11 @@ class SimPouringRunner(BaseRunner):
 
     Seeds start at ``seed_start``, far from the seeds demonstrations are collected on, so
     evaluation scenes are never training scenes.
+
+    The observations are built by the adapter the policy carries (``policy.obs_adapter``,
+    what it was trained with; its gravity model with the simulator's grippers, which the
+    simulated arms hold); for a policy without one, by the adapter of ``shape_meta``,
+    ``n_obs_steps`` and ``torque_representation``.
     """
 
     def __init__(
@@ -117,7 +121,8 @@ class SimPouringRunner(BaseRunner):
         safety: dict | ActionSafetyConfig | None = None,
     ):
         super().__init__(output_dir)
-        self.specs, _ = parse_shape_meta(shape_meta)
+        self.obs_adapter = ObservationAdapter(shape_meta, n_obs_steps, torque_representation)
+        self.specs = self.obs_adapter.specs
         self.n_obs_steps = int(n_obs_steps)
         self.n_action_steps = int(n_action_steps)
         self.n_latency_steps = int(n_latency_steps)
@@ -137,53 +142,44 @@ class SimPouringRunner(BaseRunner):
         self.safety = (dataclasses.replace(safety, control_hz=self.video_fps)
                        if safety is not None and safety.enabled else None)
         self.show_progress = show_progress
-        self.torque_representation = check_torque_representation(torque_representation)
         if frame_codec not in FRAME_CODECS:
             raise ValueError(f"SimPouringRunner frame_codec must be one of "
                              f"{sorted(FRAME_CODECS)}, found {frame_codec!r}")
         make_codec = FRAME_CODECS[frame_codec]
         self.frame_codec = make_codec() if make_codec else None
         self.rgb_keys = [spec.key for spec in self.specs if spec.type == "rgb"]
-        self.derived_keys = [spec.key for spec in self.specs if is_derived(spec.key)]
 
     # -- observation handling -----------------------------------------------------------
-    def _policy_obs(self, trials: list[_Trial], device: torch.device) -> dict[str, torch.Tensor]:
-        obs = {}
-        for spec in self.specs:
-            if spec.type == "rgb":
-                per_trial = [
-                    frames_to_tensor(np.stack([o[spec.key] for o in t.history]), spec.shape[1:])
-                    for t in trials
-                ]
-            else:
-                per_trial = [
-                    torch.from_numpy(np.stack([o[spec.key] for o in t.history]).astype(np.float32))
-                    for t in trials
-                ]
-            obs[spec.key] = torch.stack(per_trial).to(device)
-        return obs
+    def _policy_adapter(self, policy) -> ObservationAdapter:
+        """The adapter the policy was trained with, else the runner's own."""
+        adapter = getattr(policy, "obs_adapter", None)
+        if adapter is None:
+            return self.obs_adapter
+        if (adapter.specs, adapter.n_obs_steps) != (self.specs, self.n_obs_steps):
+            raise ValueError(
+                f"the policy observes {[(s.key, s.shape) for s in adapter.specs]} over "
+                f"{adapter.n_obs_steps} steps; this runner renders "
+                f"{[(s.key, s.shape) for s in self.specs]} over {self.n_obs_steps}"
+            )
+        # The simulated arms hold the simulator's grippers, whatever the training robot held.
+        return dataclasses.replace(adapter, tool=None)
 
-    def _observe(self, obs: dict[str, Any]) -> dict[str, Any]:
+    def _observe(self, obs: dict[str, Any], adapter: ObservationAdapter | None = None
+                 ) -> dict[str, Any]:
         """The observation as the policy was trained on it: frames through the storage
-        codec, keys derived from the joint state, raw or residual torque."""
+        codec, then ``adapter``'s conversion (default: the runner's own)."""
         if self.frame_codec is not None:
             codec = self.frame_codec
             obs = {**obs, **{k: np.asarray(codec.decode(codec.encode(obs[k])))
                              for k in self.rgb_keys}}
-        if self.derived_keys:
-            obs = {**obs, **{k: derived_observation(k, obs["robot_state"])
-                             for k in self.derived_keys}}
-        if self.torque_representation == "raw":
-            return obs
-        torque = torque_observation(obs["robot_state"], obs["joint_torque"],
-                                    self.torque_representation)
-        return {**obs, "joint_torque": torque}
+        return (adapter or self.obs_adapter).observe(obs)
 
-    def _start(self, pool: EnvWorkerPool, assignments: dict[int, _Trial]) -> None:
+    def _start(self, pool: EnvWorkerPool, assignments: dict[int, _Trial],
+               adapter: ObservationAdapter) -> None:
         first = pool.reset({w: t.seed for w, t in assignments.items()})
         for w, trial in assignments.items():
-            obs = self._observe(first[w])
-            trial.history.extend([obs] * self.n_obs_steps)
+            obs = self._observe(first[w], adapter)
+            trial.history.extend([obs])  # the first step fills the history
             trial.last_target = np.asarray(obs["robot_state"], dtype=np.float32).copy()
             if self.safety is not None:
                 trial.safety = ActionSafetyFilter(self.safety)
@@ -215,12 +211,13 @@ class SimPouringRunner(BaseRunner):
     @torch.inference_mode()
     def run(self, policy) -> dict[str, float]:
         policy.eval()
+        adapter = self._policy_adapter(policy)
         out_dir = Path(self.output_dir)
         video_dir = out_dir / "videos"
         if self.n_videos > 0:
             video_dir.mkdir(parents=True, exist_ok=True)
         pending = deque(
-            _Trial(k, self.seed_start + k, deque(maxlen=self.n_obs_steps), k < self.n_videos)
+            _Trial(k, self.seed_start + k, adapter.new_history(), k < self.n_videos)
             for k in range(self.n_trials)
         )
         results: list[dict[str, Any]] = []
@@ -234,10 +231,10 @@ class SimPouringRunner(BaseRunner):
                 free = [w for w in range(len(pool)) if w not in active]
                 starting = {w: pending.popleft() for w in free if pending}
                 if starting:
-                    self._start(pool, starting)
+                    self._start(pool, starting, adapter)
                     active.update(starting)
                 workers = sorted(active)
-                batch = self._policy_obs([active[w] for w in workers], policy.device)
+                batch = adapter.batch([active[w].history for w in workers], policy.device)
                 tic = time.perf_counter()
                 action = policy.predict_action(
                     batch, num_inference_steps=self.num_inference_steps
@@ -263,7 +260,7 @@ class SimPouringRunner(BaseRunner):
                     for k, (o, info) in enumerate(stepped):
                         trial.grasp.update(trial.steps + k, o["robot_state"][GRIPPERS], info)
                     trial.steps += len(report.observations)
-                    trial.history.extend(self._observe(o) for o in report.observations)
+                    trial.history.extend(self._observe(o, adapter) for o in report.observations)
                     trial.frames.extend(report.frames)
                     if report.infos:
                         trial.last_info = report.infos[-1]

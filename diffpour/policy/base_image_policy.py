@@ -14,7 +14,14 @@ class BaseImagePolicy(nn.Module):
     """``predict_action(obs_dict) -> {"action": (B, Ta, Da), ...}`` in robot units.
 
     ``obs_dict`` maps the shape_meta observation keys to (B, To, *shape) tensors.
+
+    ``obs_adapter``: the :class:`~diffpour.policy.obs_adapter.ObservationAdapter` its
+    observations are built with, set by the training workspace and by loading a checkpoint
+    (None for a policy built on its own); rollouts and the policy server build their
+    observations with it.
     """
+
+    obs_adapter = None
 
     def predict_action(self, obs_dict: Mapping[str, torch.Tensor], **kwargs):
         raise NotImplementedError(f"{type(self).__name__} does not implement predict_action")

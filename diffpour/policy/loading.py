@@ -1,7 +1,8 @@
 """A policy from its config or from a checkpoint, for training, evaluation and serving alike.
 
 Evaluating or serving a checkpoint imports this module, not the training workspace: the
-policy is rebuilt from the run config stored in the checkpoint and given its weights.
+policy is rebuilt from the run config stored in the checkpoint and given its weights and the
+observation adapter it was trained with (``policy.obs_adapter``).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from diffpour.common.checkpoint import Checkpoint, CheckpointError
 from diffpour.common.config import apply_obs_variant, instantiate
+from diffpour.policy.obs_adapter import OBS_ADAPTER_KEY, ObservationAdapter
 
 
 def config_from_checkpoint(checkpoint: Checkpoint, resolved: bool = False) -> DictConfig:
@@ -25,6 +27,20 @@ def config_from_checkpoint(checkpoint: Checkpoint, resolved: bool = False) -> Di
     return cfg
 
 
+def obs_adapter_from_checkpoint(
+    checkpoint: Checkpoint, source: str = "checkpoint"
+) -> ObservationAdapter:
+    """The observation adapter a checkpoint's policy was trained with: saved beside its
+    weights, or (checkpoints written before it was) rebuilt from the stored run config."""
+    try:
+        settings = checkpoint.state.get(OBS_ADAPTER_KEY)
+        if settings is not None:
+            return ObservationAdapter.from_dict(settings)
+        return ObservationAdapter.from_config(config_from_checkpoint(checkpoint, resolved=True))
+    except ValueError as err:
+        raise CheckpointError(f"{source}: its observation adapter: {err}") from None
+
+
 def build_policy(cfg: DictConfig) -> torch.nn.Module:
     """The untrained policy ``cfg.policy`` describes, for the obs variant ``cfg.obs``."""
     return instantiate(cfg.policy)
@@ -33,7 +49,8 @@ def build_policy(cfg: DictConfig) -> torch.nn.Module:
 def load_policy(
     checkpoint: Checkpoint, cfg: DictConfig, use_ema: bool = True, source: str = "checkpoint"
 ) -> torch.nn.Module:
-    """The policy that ``cfg`` describes, with a checkpoint's EMA (or raw) weights.
+    """The policy that ``cfg`` describes, with a checkpoint's EMA (or raw) weights and its
+    observation adapter (:func:`obs_adapter_from_checkpoint`) as ``policy.obs_adapter``.
 
     ``cfg`` must build the network the checkpoint was trained with, or the error names the
     parameters that do not fit.
@@ -49,6 +66,7 @@ def load_policy(
     if problems:
         raise CheckpointError(f"{source} does not fit the requested config: {problems}")
     policy.load_state_dict(checkpoint.state[key])
+    policy.obs_adapter = obs_adapter_from_checkpoint(checkpoint, source)
     policy.eval()
     return policy
 

@@ -1,5 +1,9 @@
 """Training loop of the hybrid image diffusion policy: EMA, AdamW, cosine LR, checkpoints.
 
+Every checkpoint holds, beside the weights, the settings of the observation adapter the
+training windows were built with (``obs_adapter``, :mod:`diffpour.policy.obs_adapter`); the
+policy carries it as ``policy.obs_adapter``, for the rollouts and for whoever loads it.
+
 Started by torchrun (or as a Slurm job of several tasks), every rank runs this loop on its
 part of each global batch of ``dataloader.batch_size`` x world size samples (see
 ``data_parallel``); rank 0 alone keeps the EMA, evaluates, logs and writes checkpoints.
@@ -44,6 +48,7 @@ from diffpour.env_runner.offline_eval import (
 )
 from diffpour.model.common.normalizer import LinearNormalizer
 from diffpour.policy.loading import build_policy
+from diffpour.policy.obs_adapter import OBS_ADAPTER_KEY, ObservationAdapter
 from diffpour.workspace import data_parallel
 from diffpour.workspace.base_workspace import (
     BaseWorkspace,
@@ -79,6 +84,8 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
         self._configure_torch()  # threads before anything is built
         seed_everything(cfg.training.seed)
         self.model = build_policy(cfg)
+        # Replaced by the dataset's own in run(), the one that built the training windows.
+        self.model.obs_adapter = ObservationAdapter.from_config(cfg)
         use_ema = cfg.training.use_ema and self.dist.is_main  # only rank 0 evaluates and saves
         self.ema_model = copy.deepcopy(self.model) if use_ema else None
         self.ema = (
@@ -106,6 +113,7 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
                          "train_seconds": self.train_seconds},
             "topk": self.topk.state_dict(),
             "rng": capture_rng_state(),
+            OBS_ADAPTER_KEY: self.model.obs_adapter.to_dict(),
         }
         if self.lr_scheduler is not None:
             state["lr_scheduler"] = self.lr_scheduler.state_dict()
@@ -284,6 +292,7 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
 
         # The dataset checks the store against shape_meta before anything trains.
         dataset = self._build_dataset()
+        self._use_obs_adapter(getattr(dataset, "obs_adapter", None))
         val_dataset = dataset.get_validation_dataset()
         loader_generator = torch.Generator()
         train_loader = self._train_dataloader(dataset, loader_generator)
@@ -362,6 +371,15 @@ class TrainDiffusionUnetHybridWorkspace(BaseWorkspace):
                             f"{cfg.training.max_train_minutes} minutes spent "
                             f"({self.train_seconds / 60:.1f})")
         return last_log
+
+    def _use_obs_adapter(self, adapter: ObservationAdapter | None) -> None:
+        """The policies observe as the dataset's windows were built (a dataset without an
+        adapter keeps the one of the config)."""
+        if adapter is None:
+            return
+        for policy in (self.model, self.ema_model):
+            if policy is not None:
+                policy.obs_adapter = adapter
 
     def _stop_reason(self, epochs_this_run: int) -> str | None:
         """Why training stops now ("done", "epochs_per_run", "budget"), or None."""

@@ -26,7 +26,7 @@ from diffpour.real_world.serving import wire
 from diffpour.real_world.serving.config import MAX_SEED
 from diffpour.real_world.serving.served_policy import ServedPolicy
 from diffpour.real_world.serving.sessions import Session, SessionStore
-from diffpour.real_world.serving.validation import RequestError, check_observation, optional_int
+from diffpour.real_world.serving.validation import RequestError, optional_int
 
 log = logging.getLogger(__name__)
 
@@ -131,13 +131,13 @@ class RequestHandler:
         seed = optional_int(msg.fields, "seed", 0, MAX_SEED)
         steps = optional_int(msg.fields, "num_inference_steps", 1, served.max_train_steps)
         steps = steps or served.num_inference_steps
-        obs = check_observation(msg.arrays, served.specs)
-        session.add(obs)
+        obs = served.check(msg.arrays)
+        session.add(obs, served.observe(obs))
         generator = session.generator
         if seed is not None:
             generator = torch.Generator(device=served.device).manual_seed(seed)
         prediction = served.predict(
-            session.stacked(), generator, steps, bool(msg.fields.get("return_action_pred"))
+            session.history, generator, steps, bool(msg.fields.get("return_action_pred"))
         )
         arrays = {"action": prediction.action}
         if prediction.action_pred is not None:

@@ -1,5 +1,6 @@
-"""A checkpoint's policy, loaded for serving: the weights (EMA by default) on the device, the
-shape_meta it was trained with, the task's control rate and the torque representation.
+"""A checkpoint's policy, loaded for serving: the weights (EMA by default) on the device with
+the observation adapter it was trained with (``policy.obs_adapter``: shape_meta, torque
+representation...), and the task's control rate.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ class LoadedPolicy:
     shape_meta: dict
     control_hz: float | None
     source: str
-    torque_representation: str = "raw"
 
 
 def load_policy_from_checkpoint(
@@ -51,8 +51,7 @@ def load_policy_from_checkpoint(
         policy = policy.to(target)
     return LoadedPolicy(
         policy=policy,
-        shape_meta=OmegaConf.to_container(cfg.shape_meta, resolve=True),
+        shape_meta=policy.obs_adapter.shape_meta,
         control_hz=control_hz,
         source=source,
-        torque_representation=str(cfg.obs.get("torque_representation", "raw")),
     )

@@ -1,9 +1,13 @@
-"""The policy as the server runs it: its observation specs, a session's history turned into
+"""The policy as the server runs it: what a robot sends it, received steps turned into
 policy input, and ``predict_action`` under one lock (one accelerator, one policy).
 
 ``policy`` offers ``predict_action(obs, generator=, num_inference_steps=)`` and the attributes
 of DiffusionUnetHybridImagePolicy (``n_obs_steps``, ``n_action_steps``, ``horizon``,
-``obs_shapes``...); ``shape_meta`` is the one it was built with.
+``obs_shapes``...); ``shape_meta`` is the one it was built with. The observations are built by
+the adapter the policy carries (``policy.obs_adapter``, saved in its checkpoint: derived keys,
+the torque representation with the training robot's tool), as in training; for a policy
+without one, by the adapter of ``shape_meta``, its ``n_obs_steps`` and
+``torque_representation``.
 
 Each prediction also counts, per low-dim key, the values of the newest step beyond the range
 the policy's normalizer was fitted on by more than ``obs_range_margin`` (normalized units):
@@ -22,10 +26,13 @@ import numpy as np
 import torch
 
 from diffpour.common.config import to_plain
-from diffpour.dataset.pouring_image_dataset import frames_to_tensor
-from diffpour.dataset.shape_meta import parse_shape_meta
-from diffpour.force.gravity import check_torque_representation, torque_observation
-from diffpour.real_world.serving.validation import RequestError, obs_format
+from diffpour.policy.obs_adapter import ObservationAdapter, ObservationHistory
+from diffpour.real_world.serving.validation import (
+    CheckedObservation,
+    RequestError,
+    check_observation,
+    obs_format,
+)
 
 DEFAULT_CONTROL_HZ = 10.0
 
@@ -51,15 +58,19 @@ class ServedPolicy:
         control_hz: float | None = None,
         num_inference_steps: int | None = None,
         obs_range_margin: float | None = 1.0,
-        torque_representation: str = "raw",
+        torque_representation: str | None = None,
         name: str | None = None,
     ):
-        self.torque_representation = check_torque_representation(torque_representation)
         self.policy = policy.eval()
         self.shape_meta = to_plain(shape_meta)
-        self.specs, action_shape = parse_shape_meta(self.shape_meta)
-        self.action_dim = int(action_shape[0])
         self.n_obs_steps = int(policy.n_obs_steps)
+        self.adapter = _served_adapter(policy, self.shape_meta, self.n_obs_steps,
+                                       torque_representation)
+        self.specs = self.adapter.specs
+        # What a robot sends: the raw keys; a derived key it may send is taken as given.
+        self.wire_specs = self.adapter.raw_specs()
+        self.optional_specs = [s for s in self.specs if s.key in self.adapter.derived_keys]
+        self.action_dim = int(self.shape_meta["action"]["shape"][0])
         self.n_action_steps = int(policy.n_action_steps)
         self.control_hz = float(control_hz) if control_hz is not None else DEFAULT_CONTROL_HZ
         self.max_train_steps = int(getattr(policy, "num_train_timesteps", 10**6))
@@ -110,7 +121,7 @@ class ServedPolicy:
         return {
             "policy": self.name,
             "shape_meta": self.shape_meta,
-            "obs_format": obs_format(self.specs),
+            "obs_format": self.wire_format(),
             "n_obs_steps": self.n_obs_steps,
             "n_action_steps": self.n_action_steps,
             "horizon": int(getattr(policy, "horizon", self.n_action_steps)),
@@ -120,16 +131,37 @@ class ServedPolicy:
             "num_inference_steps": self.default_steps,
         }
 
+    def wire_format(self) -> dict[str, dict[str, Any]]:
+        """What a robot sends per step (see :mod:`.validation`); a derived key is
+        ``optional``: computed from ``robot_state`` when it is not sent."""
+        derived = {key: {**spec, "optional": True}
+                   for key, spec in obs_format(self.optional_specs).items()}
+        return {**obs_format(self.wire_specs), **derived}
+
+    def check(self, arrays: Mapping[str, np.ndarray]) -> CheckedObservation:
+        """A received observation checked against what the policy needs."""
+        return check_observation(arrays, self.wire_specs, self.optional_specs)
+
+    def observe(self, obs: CheckedObservation) -> list[dict[str, np.ndarray]]:
+        """The received steps a history keeps (the last ``n_obs_steps``) as the policy
+        observes them."""
+        kept = min(obs.n_steps, self.n_obs_steps)
+        recent = {key: values[-kept:] for key, values in obs.steps.items()}
+        observed = self.adapter.observe(recent)
+        # Copies: a kept step must not hold on to the whole received frame.
+        return [{key: values[t].copy() for key, values in observed.items()}
+                for t in range(kept)]
+
     def predict(
         self,
-        history: Mapping[str, np.ndarray],
+        history: ObservationHistory,
         generator: torch.Generator | None,
         num_inference_steps: int | None,
         with_action_pred: bool = False,
     ) -> Prediction:
-        """The action chunk for a session's stacked history (To, wire shape) per key."""
+        """The action chunk for a session's observation history."""
         start = time.perf_counter()
-        batch = self._policy_input(history)
+        batch = self.adapter.batch([history], self.device)
         out_of_range = self._out_of_range(batch)
         with self.lock:
             preprocess_ms = (time.perf_counter() - start) * 1e3
@@ -159,25 +191,24 @@ class ServedPolicy:
             if spec.type == "low_dim" and spec.key in normalizer
         }
 
-    def _policy_input(self, stacked: Mapping[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        """History (To, wire shape) per key -> policy tensors (1, To, *shape_meta shape)."""
-        device = self.device
-        batch = {}
-        for spec in self.specs:
-            values = stacked[spec.key]
-            if spec.key == "joint_torque" and self.torque_representation != "raw":
-                if "robot_state" not in stacked:
-                    raise RequestError(
-                        "bad_observation",
-                        f"torque_representation={self.torque_representation!r} needs "
-                        "'robot_state' (joint positions) in every observation",
-                    )
-                values = torque_observation(
-                    stacked["robot_state"], values, self.torque_representation
-                ).astype(np.float32)
-            if spec.type == "rgb":
-                tensor = frames_to_tensor(values, spec.shape[1:])
-            else:
-                tensor = torch.from_numpy(values)
-            batch[spec.key] = tensor.unsqueeze(0).to(device)
-        return batch
+
+def _served_adapter(
+    policy, shape_meta: dict, n_obs_steps: int, torque_representation: str | None
+) -> ObservationAdapter:
+    """The policy's own adapter (refused when the settings given contradict it), else the
+    adapter of the settings given."""
+    adapter = getattr(policy, "obs_adapter", None)
+    if adapter is None:
+        return ObservationAdapter(shape_meta, n_obs_steps, torque_representation or "raw")
+    given = ObservationAdapter(shape_meta, n_obs_steps,
+                               torque_representation or adapter.torque_representation)
+    if given.specs != adapter.specs or (
+        given.torque_representation, given.n_obs_steps
+    ) != (adapter.torque_representation, adapter.n_obs_steps):
+        raise ValueError(
+            f"shape_meta observations {[(s.key, s.shape) for s in given.specs]} with "
+            f"torque_representation={given.torque_representation!r} differ from the "
+            f"policy's obs_adapter: {[(s.key, s.shape) for s in adapter.specs]} with "
+            f"torque_representation={adapter.torque_representation!r}"
+        )
+    return adapter

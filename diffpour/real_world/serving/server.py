@@ -44,7 +44,9 @@ class PolicyServer:
 
     ``policy`` offers ``predict_action(obs, generator=, num_inference_steps=)`` and the
     attributes of DiffusionUnetHybridImagePolicy; ``shape_meta`` is the one it was built with.
-    With ``port=0`` the bound port is in :attr:`address` after :meth:`start`.
+    The observations are built by ``policy.obs_adapter`` when the policy carries one (a
+    checkpoint's does), else by the adapter of ``shape_meta`` and ``torque_representation``
+    (None: ``raw``). With ``port=0`` the bound port is in :attr:`address` after :meth:`start`.
     """
 
     def __init__(
@@ -53,7 +55,7 @@ class PolicyServer:
         shape_meta: Mapping,
         config: ServerConfig | None = None,
         name: str | None = None,
-        torque_representation: str = "raw",
+        torque_representation: str | None = None,
     ):
         self.config = config = ServerConfig() if config is None else config
         if config.secret is None and not is_loopback(config.host):
@@ -88,7 +90,6 @@ class PolicyServer:
         return cls(
             loaded.policy, loaded.shape_meta, config,
             name=f"{type(loaded.policy).__name__} ({loaded.source})",
-            torque_representation=loaded.torque_representation,
         )
 
     @property

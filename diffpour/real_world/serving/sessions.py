@@ -5,7 +5,9 @@ A session belongs to one connection at a time (its ``owner``). A request on a se
 the session's lock, so a reconnect that resumes it (a ``hello`` with its id from another
 connection) waits for the request in progress, and the connection it was taken from is
 refused from then on. Until ``n_obs_steps`` steps have arrived the oldest one is repeated (as
-the rollouts do); a single step older than the last one is refused.
+the rollouts and the training windows do:
+:class:`~diffpour.policy.obs_adapter.ObservationHistory`); a single step older than the last
+one is refused.
 """
 
 from __future__ import annotations
@@ -13,12 +15,13 @@ from __future__ import annotations
 import threading
 import time
 import uuid
-from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from diffpour.policy.obs_adapter import ObservationHistory
 from diffpour.real_world.serving.validation import CheckedObservation, RequestError
 
 
@@ -30,7 +33,7 @@ class Session:
     n_obs_steps: int
     seed: int | None = None
     device: torch.device = torch.device("cpu")
-    history: dict[str, deque] = field(default_factory=dict)
+    history: ObservationHistory = field(init=False)
     last_timestamp: float | None = None
     n_received: int = 0
     owner: int | None = None
@@ -43,14 +46,16 @@ class Session:
         self.reset()
 
     def reset(self) -> None:
-        self.history = {}
+        self.history = ObservationHistory(self.n_obs_steps)
         self.last_timestamp = None
         self.n_received = 0
         self.generator = None
         if self.seed is not None:
             self.generator = torch.Generator(device=self.device).manual_seed(self.seed)
 
-    def add(self, obs: CheckedObservation) -> None:
+    def add(self, obs: CheckedObservation, observed: list[Mapping[str, np.ndarray]]) -> None:
+        """Add a received observation, ``observed``: its last steps as the policy observes
+        them; a whole history replaces the session's."""
         if obs.timestamps is not None and not obs.is_history and self.last_timestamp is not None:
             if obs.timestamps[0] < self.last_timestamp:
                 raise RequestError(
@@ -58,21 +63,13 @@ class Session:
                     f"observation timestamp {float(obs.timestamps[0])!r} is older than the last "
                     f"one ({self.last_timestamp!r}); send reset to start a new episode",
                 )
-        if obs.is_history or not self.history:
-            self.history = {k: deque(maxlen=self.n_obs_steps) for k in obs.steps}
+        if obs.is_history:
+            self.history.clear()
             self.n_received = 0
-            # Too short a history: repeat its oldest step.
-            pad = max(0, self.n_obs_steps - obs.n_steps)
-            for key, values in obs.steps.items():
-                self.history[key].extend([values[0].copy()] * pad)
-        for key, values in obs.steps.items():
-            self.history[key].extend(v.copy() for v in values[-self.n_obs_steps :])
+        self.history.extend(observed)  # an empty history is filled with its first step
         self.n_received += obs.n_steps
         if obs.timestamps is not None:
             self.last_timestamp = float(obs.timestamps[-1])
-
-    def stacked(self) -> dict[str, np.ndarray]:
-        return {key: np.stack(list(steps)) for key, steps in self.history.items()}
 
 
 class SessionStore:

@@ -5,7 +5,9 @@ Observation format (the camera / dataset layout, see ``describe()["obs_format"]`
 ``rgb`` key of shape_meta shape [C, H, W] is uint8 (H, W, C); a ``low_dim`` key of shape
 [D] is any real dtype (D,) (sent as float32 ideally). One step has exactly that shape; a
 leading time axis (T, ...) is a whole history. An optional ``timestamp`` array (a scalar, or
-(T,) for a history) must not decrease. Keys the policy does not use are ignored (listed).
+(T,) for a history) must not decrease. A key computed from others (``ee_pose``, derived from
+``robot_state``) may be left out; sent, it is checked and taken as given. Keys the policy does
+not use are ignored (listed).
 """
 
 from __future__ import annotations
@@ -86,8 +88,11 @@ class CheckedObservation:
     ignored_keys: list[str]
 
 
-def check_observation(arrays: Mapping[str, np.ndarray], specs: list[ObsSpec]) -> CheckedObservation:
-    """Validate a received observation against the policy's shape_meta.
+def check_observation(
+    arrays: Mapping[str, np.ndarray], specs: list[ObsSpec], optional: list[ObsSpec] = ()
+) -> CheckedObservation:
+    """Validate a received observation against the keys it must carry (``specs``) and those
+    it may carry (``optional``: checked when present).
 
     Raises :class:`RequestError` ("bad_observation") naming the key, expected and found.
     """
@@ -104,7 +109,7 @@ def check_observation(arrays: Mapping[str, np.ndarray], specs: list[ObsSpec]) ->
         )
         raise fail(f"observation is missing key(s) {missing} (expected {expected})")
     steps, n_steps, is_history = {}, None, None
-    for spec in specs:
+    for spec in [*specs, *(s for s in optional if s.key in arrays)]:
         array = arrays[spec.key]
         step_shape = wire_step_shape(spec)
         if array.ndim == len(step_shape) and array.shape == step_shape:
@@ -151,6 +156,6 @@ def check_observation(arrays: Mapping[str, np.ndarray], specs: list[ObsSpec]) ->
         if (np.diff(ts) < 0).any():
             raise fail(f"observation 'timestamp' of a history must not decrease: {_brief(ts)}")
         timestamps = ts
-    known = {s.key for s in specs} | {TIMESTAMP_KEY}
+    known = {s.key for s in (*specs, *optional)} | {TIMESTAMP_KEY}
     ignored = sorted(k for k in arrays if k not in known)
     return CheckedObservation(steps, int(n_steps), bool(is_history), timestamps, ignored)

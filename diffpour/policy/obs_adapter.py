@@ -1,0 +1,266 @@
+"""The policy's observation: how raw steps become the tensors the policy takes, in one place
+for the training dataset, the simulated rollouts and the policy server.
+
+A raw step is what the simulator, the robot or a store gives: camera frames (H, W, C) uint8
+and low-dim arrays, without the keys computed from others. An :class:`ObservationAdapter`
+holds plain settings (the shape_meta, ``n_obs_steps``, the torque representation with the
+``tool`` its gravity model needs, the action representation) and
+
+- converts raw steps (:meth:`~ObservationAdapter.observe`): derived keys (``ee_pose``,
+  :mod:`diffpour.dataset.derived_obs`) computed from ``robot_state`` where a step does not
+  carry them, ``joint_torque`` in the torque representation
+  (:func:`diffpour.force.gravity.torque_observation`);
+- keeps the last ``n_obs_steps`` converted steps (:class:`ObservationHistory`); an episode's
+  first step fills it, as the dataset repeats an episode's first step before it;
+- turns stacked steps into tensors (:meth:`~ObservationAdapter.window_tensors`,
+  :meth:`~ObservationAdapter.batch`).
+
+Its settings (:meth:`~ObservationAdapter.to_dict`) are saved in every checkpoint under
+:data:`OBS_ADAPTER_KEY` and the policy carries it as ``policy.obs_adapter``, so evaluation and
+serving build the observations the policy was trained on. Passing the simulator's renders
+through the store's codec stays with the simulated rollouts; actions are converted by the
+policy itself (``action_representation`` is recorded here so that every setting that shapes
+what the policy sees and predicts travels together).
+"""
+
+from __future__ import annotations
+
+import copy
+import numbers
+from collections import deque
+from collections.abc import Collection, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from diffpour.common.config import to_plain
+from diffpour.common.schema import JOINT_TORQUE, ROBOT_STATE_DIM
+from diffpour.dataset.derived_obs import derived_observation, is_derived
+from diffpour.dataset.shape_meta import ObsSpec, parse_shape_meta
+from diffpour.force.gravity import check_torque_representation, tool_model, torque_observation
+from diffpour.force.tool import parse_tools
+from diffpour.model.common.action_representation import STATE_KEY, check_action_representation
+
+OBS_ADAPTER_KEY = "obs_adapter"  # its settings in a checkpoint's state
+RGB_DTYPES = ("float32", "uint8")
+_INV_255 = np.float32(1.0 / 255.0)
+
+
+def frames_to_tensor(
+    frames: np.ndarray, hw: tuple[int, int], dtype: str = "float32"
+) -> torch.Tensor:
+    """(K, H', W', C) uint8 -> (K, C, H, W) float32 in [0, 1] (or uint8 0..255 with
+    ``dtype="uint8"``), resized when the stored size differs."""
+    h, w = hw
+    if frames.shape[1:3] != (h, w):
+        shrink = frames.shape[1] > h or frames.shape[2] > w
+        interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+        frames = np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
+        if frames.ndim == 3:  # cv2 drops a single channel
+            frames = frames[..., None]
+    # numpy, single-threaded: torch's threaded copy only adds contention in loader workers.
+    chw = np.ascontiguousarray(frames.transpose(0, 3, 1, 2))
+    if dtype == "uint8":
+        return torch.from_numpy(chw)
+    out = np.empty(chw.shape, dtype=np.float32)
+    np.multiply(chw, _INV_255, out=out)
+    return torch.from_numpy(out)
+
+
+class ObservationHistory:
+    """The last ``n_obs_steps`` observed steps of one episode.
+
+    The first step added to an empty history fills it: the policy's first call of an
+    episode sees that step ``n_obs_steps`` times, as the dataset pads an episode's start.
+    """
+
+    def __init__(self, n_obs_steps: int):
+        self._steps: deque[Mapping[str, np.ndarray]] = deque(maxlen=int(n_obs_steps))
+
+    def __len__(self) -> int:
+        return len(self._steps)
+
+    def clear(self) -> None:
+        self._steps.clear()
+
+    def extend(self, steps: Iterable[Mapping[str, np.ndarray]]) -> None:
+        for step in steps:
+            if not self._steps:
+                self._steps.extend([step] * (self._steps.maxlen - 1))
+            self._steps.append(step)
+
+    def stacked(self, keys: Iterable[str]) -> dict[str, np.ndarray]:
+        """(n_obs_steps, step shape) per key, oldest step first."""
+        if not self._steps:
+            raise ValueError("the observation history is empty: add the episode's first step")
+        return {key: np.stack([step[key] for step in self._steps]) for key in keys}
+
+
+@dataclass(frozen=True)
+class ObservationAdapter:
+    """How raw steps become the policy's observations (see the module docstring).
+
+    ``shape_meta``: the policy's (observation keys with shape and type, the action);
+    ``torque_representation``: ``raw`` or ``residual`` (tau - tau_grav(q), used when the
+    observations include ``joint_torque``); ``tool``: the tool on each flange for that
+    gravity model, ``{left: ..., right: ...}`` as in ``task.tool`` (None: the simulator's
+    grippers); ``action_representation``: ``absolute`` or ``relative``.
+    """
+
+    shape_meta: dict
+    n_obs_steps: int
+    torque_representation: str = "raw"
+    tool: dict | None = None
+    action_representation: str = "absolute"
+    # Computed from the settings above.
+    specs: list[ObsSpec] = field(init=False, repr=False, compare=False)
+    derived_keys: list[str] = field(init=False, repr=False, compare=False)
+    residual: bool = field(init=False, repr=False, compare=False)
+    relative_dims: int = field(init=False, repr=False, compare=False)
+    _gravity_tools: dict | None = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        shape_meta = copy.deepcopy(to_plain(self.shape_meta))
+        tool = copy.deepcopy(to_plain(self.tool))
+        check_torque_representation(self.torque_representation)
+        tools = None if tool is None else parse_tools(tool, "tool")
+        specs, _ = parse_shape_meta(shape_meta)
+        relative_dims = check_action_representation(self.action_representation, shape_meta)
+        steps = self.n_obs_steps
+        if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
+            raise ValueError(f"n_obs_steps must be an integer >= 1, found {self.n_obs_steps!r}")
+        keys = [spec.key for spec in specs]
+        settings = {
+            "shape_meta": shape_meta,
+            "n_obs_steps": int(self.n_obs_steps),
+            "tool": tool,
+            "specs": specs,
+            "derived_keys": [key for key in keys if is_derived(key)],
+            "residual": self.torque_representation == "residual" and JOINT_TORQUE in keys,
+            "relative_dims": relative_dims,
+            "_gravity_tools": tools,
+        }
+        for name, value in settings.items():
+            object.__setattr__(self, name, value)
+
+    # ------------------------------------------------------------------ settings
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as plain values (what a checkpoint stores)."""
+        return {f.name: copy.deepcopy(getattr(self, f.name)) for f in fields(self) if f.init}
+
+    @classmethod
+    def from_dict(cls, settings: Mapping[str, Any]) -> ObservationAdapter:
+        """The adapter of :meth:`to_dict`'s settings."""
+        names = [f.name for f in fields(cls) if f.init]
+        unknown = sorted(str(key) for key in settings if key not in names)
+        missing = [name for name in ("shape_meta", "n_obs_steps") if name not in settings]
+        if unknown or missing:
+            raise ValueError(
+                f"observation adapter settings: unknown key(s) {unknown}, missing {missing}; "
+                f"expected {names}"
+            )
+        return cls(**settings)
+
+    @classmethod
+    def from_config(cls, cfg) -> ObservationAdapter:
+        """The adapter a training run's config describes: its dataset's settings (older
+        configs lack some: then the obs variant's and the policy's, else the defaults)."""
+        def first(keys: Sequence[str], default: Any = None) -> Any:
+            for key in keys:
+                value = OmegaConf.select(cfg, key, default=None)
+                if value is not None:
+                    return to_plain(value)
+            return default
+
+        shape_meta = first(["shape_meta"])
+        n_obs_steps = first(["policy.n_obs_steps", "n_obs_steps"])
+        if shape_meta is None or n_obs_steps is None:
+            raise ValueError(
+                "the run config names no shape_meta or n_obs_steps, so it does not say what "
+                "the policy observes"
+            )
+        return cls(
+            shape_meta=shape_meta,
+            n_obs_steps=n_obs_steps,
+            torque_representation=first(
+                ["task.dataset.torque_representation", "obs.torque_representation"], "raw"),
+            tool=first(["task.dataset.tool"]),
+            action_representation=first(
+                ["task.dataset.action_representation", "policy.action_representation"],
+                "absolute"),
+        )
+
+    # ------------------------------------------------------------------ raw steps
+    def needs_state(self, available: Collection[str] = ()) -> bool:
+        """Whether converting raw steps that hold the keys ``available`` needs
+        ``robot_state``: for the residual torque, or a derived key they lack."""
+        return self.residual or any(key not in available for key in self.derived_keys)
+
+    def raw_specs(self) -> list[ObsSpec]:
+        """What every raw step must carry: the observation keys but the derived ones, and
+        ``robot_state`` when the conversion needs it. (A step may carry a derived key too:
+        it is then taken as given.)"""
+        specs = [spec for spec in self.specs if spec.key not in self.derived_keys]
+        if self.needs_state() and all(spec.key != STATE_KEY for spec in specs):
+            specs.append(ObsSpec(STATE_KEY, (ROBOT_STATE_DIM,), "low_dim"))
+        return specs
+
+    def observe(self, raw: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """One raw step (or runs (T, ...) of steps, key by key) as the policy observes it:
+        every key of ``raw``, the derived keys it lacks computed from ``robot_state``, and
+        ``joint_torque`` in the torque representation. Frames pass unchanged."""
+        missing = [key for key in self.derived_keys if key not in raw]
+        if not missing and not self.residual:
+            return dict(raw)
+        needed = [STATE_KEY, *([JOINT_TORQUE] if self.residual else [])]
+        absent = [key for key in needed if key not in raw]
+        if absent:
+            uses = missing + ([f"torque_representation={self.torque_representation!r}"]
+                              if self.residual else [])
+            raise ValueError(f"the observation lacks {absent}, which {uses} need(s); it holds "
+                             f"{sorted(raw)}")
+        state = raw[STATE_KEY]
+        observed = dict(raw)
+        for key in missing:
+            observed[key] = derived_observation(key, state)
+        if self.residual:
+            observed[JOINT_TORQUE] = torque_observation(
+                state, raw[JOINT_TORQUE], "residual", tool_model(self._gravity_tools)
+            )
+        return observed
+
+    def new_history(self) -> ObservationHistory:
+        return ObservationHistory(self.n_obs_steps)
+
+    # ------------------------------------------------------------------ tensors
+    def window_tensors(
+        self, window: Mapping[str, np.ndarray], rgb_dtype: str = "float32"
+    ) -> dict[str, torch.Tensor]:
+        """Stacked observed steps (To, step shape) per key -> tensors (To, *shape_meta
+        shape): frames (To, H, W, C) uint8 to (To, C, H, W) float32 in [0, 1] (uint8 with
+        ``rgb_dtype="uint8"``) at the policy's size, low-dim keys float32."""
+        if rgb_dtype not in RGB_DTYPES:
+            raise ValueError(f"rgb_dtype must be one of {RGB_DTYPES}, found {rgb_dtype!r}")
+        tensors = {}
+        for spec in self.specs:
+            values = window[spec.key]
+            if spec.type == "rgb":
+                tensors[spec.key] = frames_to_tensor(values, spec.shape[1:], rgb_dtype)
+            else:
+                tensors[spec.key] = torch.from_numpy(values.astype(np.float32, copy=False))
+        return tensors
+
+    def batch(
+        self, histories: Sequence[ObservationHistory], device: torch.device | None = None
+    ) -> dict[str, torch.Tensor]:
+        """The policy's input for a batch of histories: (B, n_obs_steps, *shape) per key."""
+        keys = [spec.key for spec in self.specs]
+        windows = [self.window_tensors(history.stacked(keys)) for history in histories]
+        batch = {key: torch.stack([window[key] for window in windows]) for key in keys}
+        if device is not None:
+            batch = {key: value.to(device) for key, value in batch.items()}
+        return batch

@@ -14,7 +14,10 @@ position over every episode of the store: 1.0 where the expert goes exactly wher
 container is, smaller early in the reach. A policy far below it ignores the container.
 
     python -m diffpour.analysis.object_sensitivity CHECKPOINT [dataset=PATH] [arm=right]
-        [offsets=-30,-15,-6] [shift=0.03] [num_inference_steps=10] [json=PATH]
+        [offsets=-30,-15,-6] [shift=0.03] [num_inference_steps=10] [split=val] [json=PATH]
+
+``split=train`` measures on the training episodes instead: a policy whose gain is high there
+and low on the validation episodes has memorised the demonstrations' container positions.
 
 Sampling uses DDIM (``num_inference_steps``) with one fixed seed for both predictions, so
 the difference is the shift's alone. Only arms' containers in ``object_state`` (the
@@ -47,7 +50,8 @@ from diffpour.policy.loading import config_from_checkpoint, load_policy
 
 GRASPED_CONTAINER = {"left": "source", "right": "target"}  # the simulator's task
 CLOSED = 0.5
-OPTIONS = ("dataset", "arm", "offsets", "shift", "num_inference_steps", "json")
+OPTIONS = ("dataset", "arm", "offsets", "shift", "num_inference_steps", "split", "json")
+SPLITS = ("train", "val")
 
 
 def container_xy_columns(arm: str) -> slice:
@@ -129,11 +133,14 @@ def policy_response(policy, obs: dict[str, torch.Tensor], arm: str, shift: float
 
 def object_sensitivity(checkpoint: str | Path, dataset_path: str | None = None,
                        arm: str = "right", offsets: Sequence[int] = (-30, -15, -6),
-                       shift: float = 0.03, num_inference_steps: int = 10) -> list[dict]:
+                       shift: float = 0.03, num_inference_steps: int = 10,
+                       split: str = "val") -> list[dict]:
     """One row per offset: the policy's and the demonstrations' gains and the policy's
-    open-loop hand error on the validation episodes."""
+    open-loop hand error on the ``split`` episodes (at most 10 of the training ones)."""
     if arm not in GRASPED_CONTAINER:
         raise ValueError(f"arm must be one of {sorted(GRASPED_CONTAINER)}, found {arm!r}")
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, found {split!r}")
     ckpt = load_checkpoint(checkpoint)
     cfg = config_from_checkpoint(ckpt)
     if dataset_path is not None:
@@ -143,17 +150,17 @@ def object_sensitivity(checkpoint: str | Path, dataset_path: str | None = None,
     policy = load_policy(ckpt, cfg, source=str(checkpoint))
     policy.noise_scheduler = _ddim_like(policy.noise_scheduler)
     dataset = instantiate(cfg.task.dataset)
-    validation = dataset.get_validation_dataset()
+    windows_from = dataset.get_validation_dataset() if split == "val" else dataset
     store = dataset.replay_buffer
     action, object_state = np.asarray(store[ACTION][:]), np.asarray(store[OBJECT_STATE][:])
     ends = np.asarray(store.episode_ends)
     closes = close_steps(action, ends, arm)
     rows = []
     for offset in offsets:
-        windows = _windows_at(validation, closes + offset)
+        windows = _windows_at(windows_from, closes + offset)[:10]
         if not windows:
-            raise ValueError(f"no validation window at offset {offset} from the {arm} close")
-        samples = [validation[i] for i in windows]
+            raise ValueError(f"no {split} window at offset {offset} from the {arm} close")
+        samples = [windows_from[i] for i in windows]
         obs = {k: torch.stack([s["obs"][k] for s in samples]) for k in samples[0]["obs"]}
         response = policy_response(policy, obs, arm, shift, num_inference_steps)
         last = policy.n_action_steps - 1
@@ -187,6 +194,7 @@ def _run(argv: list[str]) -> str:
         offsets=[int(v) for v in opts.get("offsets", "-30,-15,-6").split(",")],
         shift=float(opts.get("shift", 0.03)),
         num_inference_steps=int(opts.get("num_inference_steps", 10)),
+        split=opts.get("split", "val"),
     )
     if "json" in opts:
         Path(opts["json"]).write_text(json.dumps(rows, indent=2) + "\n")

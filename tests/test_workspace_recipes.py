@@ -13,12 +13,15 @@ def _compose(*overrides):
     return compose_config(TRAIN_CONFIG, *overrides)
 
 
-def test_sim_low_dim_sees_no_camera_and_predicts_relative_targets():
+def test_sim_low_dim_sees_no_camera_and_learns_absolute_targets_from_noised_motion():
     cfg = _compose("+experiment=sim_low_dim")
     policy = build_policy(cfg)
     assert policy.rgb_keys == []
     assert set(policy.obs_shapes) == {"robot_state", "joint_torque", "object_state", "ee_pose"}
-    assert policy.action_representation == "relative"
+    assert policy.action_representation == "absolute"
+    # the inputs that carry the motion under way are noised in training, the containers not
+    assert set(policy.obs_noise) == {"robot_state", "ee_pose", "joint_torque"}
+    assert min(policy.obs_noise.values()) > 0
     assert cfg.training.max_train_minutes is not None
     assert cfg.task.name == "sim_pouring"
 

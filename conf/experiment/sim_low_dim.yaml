@@ -1,9 +1,10 @@
 # @package _global_
 # Low-dimensional policy in the simulator (obs=low_dim_ee: joint state, raw torque, the
 # containers' poses and each hand's pose from forward kinematics; no cameras), sized for a
-# 2-core CPU: the first rung of the study in reports/study_sim_low_dim.md, which lists what
-# each setting measured (row B, with ee_pose, found the source in 6 of 20 trials where row A,
-# obs=low_dim, did in 1 of 20 with the same sampler; `obs=low_dim` gives row A's inputs).
+# 2-core CPU: row D of the study in reports/study_sim_low_dim.md, which lists what each
+# setting measured (reports/study_sim_low_dim_notes.md says why): absolute joint targets and
+# training-time noise on the joint state, hand poses and torque grasped the empty container
+# in 19 of 20 trials at 5,130 steps, where relative targets without noise (row B) did in 6.
 #
 #   python train.py +experiment=sim_low_dim
 #   python eval.py checkpoint=outputs/.../checkpoints/latest.ckpt
@@ -23,12 +24,19 @@ task:
   env_runner:
     n_trials: 20
 
-# Joint targets relative to the current joints: the early-episode knock-overs of absolute
-# targets went away in the issue's probe.
-action_representation: relative
+# Absolute joint targets (the thesis's): with targets relative to the current joints the
+# policy's reach barely followed the container (row B).
+action_representation: absolute
 
 policy:
   down_dims: [64, 128, 256]   # measured s/step on 2 cores: see the study report
+  # Noise on the inputs that carry the motion under way (normalised units): without it the
+  # policy continues the demonstrated motion and hardly reads where the container is
+  # (python -m diffpour.analysis.object_sensitivity CHECKPOINT measures it).
+  obs_noise:
+    robot_state: 0.05
+    ee_pose: 0.05
+    joint_torque: 0.1
   num_inference_steps: 100
   noise_scheduler:
     prediction_type: sample

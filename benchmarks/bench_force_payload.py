@@ -18,8 +18,8 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.dataset.demo_data import ensure_demo_dataset
 from diffpour.force.evaluation import payload_errors
-from diffpour.sim.demo_data import ensure_demo_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 ROWS = (

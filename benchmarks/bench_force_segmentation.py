@@ -16,9 +16,9 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.dataset.demo_data import ensure_demo_dataset
 from diffpour.force.evaluation import segmentation_errors
 from diffpour.force.segmentation import EVENT_NAMES, SegmentationConfig
-from diffpour.sim.demo_data import ensure_demo_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 

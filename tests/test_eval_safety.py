@@ -8,8 +8,8 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from diffpour.common.action_safety import ActionSafetyConfig, ActionSafetyFilter
 from diffpour.env_runner.sim_pouring_runner import SimPouringRunner
+from diffpour.safety.action_safety import ActionSafetyConfig, ActionSafetyFilter
 from diffpour.workspace.evaluate import apply_overrides
 
 REPO = Path(__file__).resolve().parents[1]

@@ -13,6 +13,7 @@ from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.common.schema import gripper_column
+from diffpour.dataset.demo_data import ensure_demo_dataset
 from diffpour.force.evaluation import payload_errors, segmentation_errors
 from diffpour.force.gravity import residual_torque
 from diffpour.force.ground_truth import (
@@ -25,7 +26,6 @@ from diffpour.force.ground_truth import (
 )
 from diffpour.force.payload import estimate_held_mass
 from diffpour.force.segmentation import SegmentationConfig
-from diffpour.sim.demo_data import ensure_demo_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "torque_segmentation.ipynb"

@@ -16,12 +16,12 @@ from diffpour.common.checkpoint import (
 from diffpour.common.config import instantiate
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.derived_obs import derived_observation
+from diffpour.dataset.obs_adapter import OBS_ADAPTER_KEY, ObservationAdapter
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.env_runner import sim_pouring_runner
 from diffpour.env_runner.env_workers import ChunkResult
 from diffpour.env_runner.sim_pouring_runner import SimPouringRunner
 from diffpour.policy.loading import config_from_checkpoint, load_policy, obs_adapter_from_checkpoint
-from diffpour.policy.obs_adapter import OBS_ADAPTER_KEY, ObservationAdapter
 from diffpour.real_world.serving.config import ServerConfig
 from diffpour.real_world.serving.policy_client import PolicyClient
 from diffpour.real_world.serving.server import PolicyServer

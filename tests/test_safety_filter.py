@@ -8,7 +8,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from diffpour.common.action_safety import (
+from diffpour.safety.action_safety import (
     CHECKS,
     ActionSafetyConfig,
     ActionSafetyFilter,

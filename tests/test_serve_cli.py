@@ -16,10 +16,10 @@ from omegaconf import OmegaConf
 
 from diffpour.common.checkpoint import CheckpointError, load_checkpoint
 from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.dataset.obs_adapter import frames_to_tensor
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 from diffpour.policy.loading import config_from_checkpoint, load_policy
-from diffpour.policy.obs_adapter import frames_to_tensor
 from diffpour.real_world.serve_policy import make_server
 from diffpour.real_world.serving import wire
 from diffpour.real_world.serving.config import ServePolicyConfig, ServerConfig, read_secret

@@ -9,7 +9,7 @@ import pytest
 import torch
 from serve_helpers import CAMERAS, IMAGE_HW, step_obs, tiny_served_policy
 
-from diffpour.policy.obs_adapter import frames_to_tensor
+from diffpour.dataset.obs_adapter import frames_to_tensor
 from diffpour.real_world.serving import wire
 from diffpour.real_world.serving.config import ServerConfig
 from diffpour.real_world.serving.policy_client import (

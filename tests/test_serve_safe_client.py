@@ -5,12 +5,12 @@ import pytest
 import torch
 from serve_helpers import step_obs, tiny_served_policy
 
-from diffpour.common.action_safety import ActionSafetyFilter
 from diffpour.model.common.normalizer import SingleFieldLinearNormalizer
 from diffpour.real_world.serving.config import ServerConfig
 from diffpour.real_world.serving.policy_client import PolicyClient
 from diffpour.real_world.serving.safe_client import SafePolicyClient
 from diffpour.real_world.serving.server import PolicyServer
+from diffpour.safety.action_safety import ActionSafetyFilter
 
 PERIOD = 0.1  # 10 Hz
 

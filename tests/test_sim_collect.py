@@ -11,8 +11,8 @@ import torch
 
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
+from diffpour.dataset.sim_pouring_dataset import make_sim_pouring_dataset
 from diffpour.sim.collect import ATTRS_KEY, SIM_VERSION, collect_demonstrations
-from diffpour.sim.dataset import make_sim_pouring_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE = (48, 64)
@@ -140,7 +140,7 @@ def test_collection_refuses_to_append_to_a_store_it_did_not_collect(tmp_path):
 
 @pytest.mark.slow
 def test_frames_are_rendered_for_camera_policies_and_for_stores_that_hold_them(store, tmp_path):
-    from diffpour.sim.dataset import _needs_frames
+    from diffpour.dataset.sim_pouring_dataset import _needs_frames
 
     fresh = tmp_path / "fresh.zarr"
     assert not _needs_frames(fresh, [])  # a camera-free policy's new store: no frames

@@ -1,5 +1,5 @@
 # Safety filter of the commanded targets of the two iiwa 7 arms
-# (diffpour/common/action_safety.py; these are its defaults). The robot side
+# (diffpour/safety/action_safety.py; these are its defaults). The robot side
 # (diffpour.real_world.serving.safe_client.SafePolicyClient) filters every target with them; the
 # simulated rollouts take the same node as task.env_runner.safety (off there by default).
 enabled: true                   # false: no limits; a NaN or Inf target still holds position

@@ -40,7 +40,7 @@ shape_meta:
     joint_dims: 14              # leading dims that are joint positions (as in robot_state)
 
 dataset:
-  _target_: diffpour.sim.dataset.make_sim_pouring_dataset
+  _target_: diffpour.dataset.sim_pouring_dataset.make_sim_pouring_dataset
   dataset_path: ${task.dataset_path}
   shape_meta: ${shape_meta}
   n_demonstrations: 100       # collected on first use (python -m diffpour.sim.collect does the same)

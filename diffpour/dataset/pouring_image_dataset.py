@@ -13,10 +13,10 @@ import torch
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.common.sampler import SequenceSampler, downsample_mask, get_val_mask
 from diffpour.dataset.base_dataset import BaseImageDataset
+from diffpour.dataset.obs_adapter import RGB_DTYPES, ObservationAdapter
 from diffpour.dataset.shape_meta import check_finite, validate_against_shape_meta
 from diffpour.model.common.action_representation import STATE_KEY, to_relative
 from diffpour.model.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
-from diffpour.policy.obs_adapter import RGB_DTYPES, ObservationAdapter
 
 
 class PouringImageDataset(BaseImageDataset):
@@ -39,7 +39,7 @@ class PouringImageDataset(BaseImageDataset):
     ``tool``: the tool on each flange for the gravity model of the residual torque,
     ``{left: ..., right: ...}`` as in ``diffpour.force.tool`` (None: the simulator's grippers).
 
-    ``obs_adapter`` (:class:`~diffpour.policy.obs_adapter.ObservationAdapter`) turns the
+    ``obs_adapter`` (:class:`~diffpour.dataset.obs_adapter.ObservationAdapter`) turns the
     stored steps into the policy's observations; the rollouts and the policy server use the
     same one, and the workspace saves it with the policy.
     """

@@ -10,7 +10,7 @@ Rendered frames go through the codec the training frames were stored with
 (``frame_codec``: JPEG, the collection's default), so the policy sees the same compression
 artefacts in rollouts as in training. The rest of the observation (derived keys, the torque
 representation, the history padded at an episode's start, the batch of tensors) is built by
-the policy's :class:`~diffpour.policy.obs_adapter.ObservationAdapter`, as in training.
+the policy's :class:`~diffpour.dataset.obs_adapter.ObservationAdapter`, as in training.
 
 With ``safety`` enabled (the robot's action filter, conf/safety/iiwa7.yaml, at the
 simulator's control rate), every executed target passes the filter first, as it would on the
@@ -41,14 +41,14 @@ from diffpour.analysis.subtask_report import (
     format_subtask_table,
     subtask_counts,
 )
-from diffpour.common.action_safety import ActionSafetyConfig, ActionSafetyFilter, combine_reports
 from diffpour.common.codecs import jpeg_codec
 from diffpour.common.schema import CAMERAS, GRIPPERS
+from diffpour.dataset.obs_adapter import ObservationAdapter, ObservationHistory
 from diffpour.env_runner.base_runner import BaseRunner
 from diffpour.env_runner.env_workers import EnvWorkerPool
 from diffpour.env_runner.grasp_diagnostics import GraspTrace
 from diffpour.env_runner.grasp_diagnostics import summarize as summarize_grasps
-from diffpour.policy.obs_adapter import ObservationAdapter, ObservationHistory
+from diffpour.safety.action_safety import ActionSafetyConfig, ActionSafetyFilter, combine_reports
 
 VIDEO_KEYS = CAMERAS
 FRAME_CODECS = {"jpeg": jpeg_codec, "none": None}

@@ -11,5 +11,5 @@
 - ``tool``: the tool on each flange (the simulator's gripper, none, or a lab's) for the model.
 - ``ground_truth``: what a simulated dataset records as truth (key events from its phase
   labels, the held mass); ``evaluation``: the scores against it; ``plots``: the figures.
-  (The notebook's dataset is made by :mod:`diffpour.sim.demo_data`.)
+  (The notebook's dataset is made by :mod:`diffpour.dataset.demo_data`.)
 """

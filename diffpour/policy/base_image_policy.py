@@ -15,7 +15,7 @@ class BaseImagePolicy(nn.Module):
 
     ``obs_dict`` maps the shape_meta observation keys to (B, To, *shape) tensors.
 
-    ``obs_adapter``: the :class:`~diffpour.policy.obs_adapter.ObservationAdapter` its
+    ``obs_adapter``: the :class:`~diffpour.dataset.obs_adapter.ObservationAdapter` its
     observations are built with, set by the training workspace and by loading a checkpoint
     (None for a policy built on its own); rollouts and the policy server build their
     observations with it.

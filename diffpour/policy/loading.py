@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from diffpour.common.checkpoint import Checkpoint, CheckpointError
 from diffpour.common.config import apply_obs_variant, instantiate
-from diffpour.policy.obs_adapter import OBS_ADAPTER_KEY, ObservationAdapter
+from diffpour.dataset.obs_adapter import OBS_ADAPTER_KEY, ObservationAdapter
 
 
 def config_from_checkpoint(checkpoint: Checkpoint, resolved: bool = False) -> DictConfig:

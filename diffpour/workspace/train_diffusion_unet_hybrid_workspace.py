@@ -1,7 +1,7 @@
 """Training loop of the hybrid image diffusion policy: EMA, AdamW, cosine LR, checkpoints.
 
 Every checkpoint holds, beside the weights, the settings of the observation adapter the
-training windows were built with (``obs_adapter``, :mod:`diffpour.policy.obs_adapter`); the
+training windows were built with (``obs_adapter``, :mod:`diffpour.dataset.obs_adapter`); the
 policy carries it as ``policy.obs_adapter``, for the rollouts and for whoever loads it.
 
 Started by torchrun (or as a Slurm job of several tasks), every rank runs this loop on its
@@ -41,6 +41,7 @@ from diffpour.common.config import instantiate
 from diffpour.common.json_logger import JsonLogger
 from diffpour.common.precision import autocast, check_mixed_precision
 from diffpour.common.pytorch_util import dict_apply, to_device
+from diffpour.dataset.obs_adapter import OBS_ADAPTER_KEY, ObservationAdapter
 from diffpour.env_runner.offline_eval import (
     executed_chunk_errors,
     hold_still_dims,
@@ -48,7 +49,6 @@ from diffpour.env_runner.offline_eval import (
 )
 from diffpour.model.common.normalizer import LinearNormalizer
 from diffpour.policy.loading import build_policy
-from diffpour.policy.obs_adapter import OBS_ADAPTER_KEY, ObservationAdapter
 from diffpour.workspace import data_parallel
 from diffpour.workspace.base_workspace import (
     BaseWorkspace,

@@ -16,7 +16,7 @@ beyond the range its normalizer was fitted on (``obs_out_of_range``; the server'
 ``obs_range_margin`` says how far beyond). Step k of a chunk is due in the control period that
 starts at obs_time + (n_latency_steps + k) / control_hz and is never sent after that period:
 :meth:`SafePolicyClient.command` skips steps whose time has passed and holds after the last.
-Every target is filtered by :class:`~diffpour.common.action_safety.ActionSafetyFilter`
+Every target is filtered by :class:`~diffpour.safety.action_safety.ActionSafetyFilter`
 when it is sent, against the last target actually sent. :meth:`SafePolicyClient.report`
 gives both counts.
 """
@@ -31,13 +31,13 @@ from typing import Any
 
 import numpy as np
 
-from diffpour.common.action_safety import ActionSafetyConfig, ActionSafetyFilter
 from diffpour.real_world.serving.policy_client import (
     PolicyClient,
     PolicyConnectionError,
     PolicyServerError,
     PolicyTimeoutError,
 )
+from diffpour.safety.action_safety import ActionSafetyConfig, ActionSafetyFilter
 
 HOLD_REASONS = (
     "server_timeout",

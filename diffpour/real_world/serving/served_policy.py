@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from diffpour.common.config import to_plain
-from diffpour.policy.obs_adapter import ObservationAdapter, ObservationHistory
+from diffpour.dataset.obs_adapter import ObservationAdapter, ObservationHistory
 from diffpour.real_world.serving.validation import (
     CheckedObservation,
     RequestError,

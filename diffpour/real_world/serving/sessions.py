@@ -6,7 +6,7 @@ the session's lock, so a reconnect that resumes it (a ``hello`` with its id from
 connection) waits for the request in progress, and the connection it was taken from is
 refused from then on. Until ``n_obs_steps`` steps have arrived the oldest one is repeated (as
 the rollouts and the training windows do:
-:class:`~diffpour.policy.obs_adapter.ObservationHistory`); a single step older than the last
+:class:`~diffpour.dataset.obs_adapter.ObservationHistory`); a single step older than the last
 one is refused.
 """
 
@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from diffpour.policy.obs_adapter import ObservationHistory
+from diffpour.dataset.obs_adapter import ObservationHistory
 from diffpour.real_world.serving.validation import CheckedObservation, RequestError
 
 

@@ -21,6 +21,9 @@ serving build the observations the policy was trained on. Passing the simulator'
 through the store's codec stays with the simulated rollouts; actions are converted by the
 policy itself (``action_representation`` is recorded here so that every setting that shapes
 what the policy sees and predicts travels together).
+
+It lives with the dataset, the lowest of its users, so that the dataset needs nothing from the
+policy layer above it.
 """
 
 from __future__ import annotations

@@ -3,11 +3,13 @@
 import json
 import os
 
+import hydra
 import numpy as np
 import pytest
 import torch
 
 from diffpour.common.checkpoint import (
+    Checkpoint,
     CheckpointError,
     TopKCheckpointManager,
     check_plain,
@@ -17,6 +19,8 @@ from diffpour.common.checkpoint import (
 )
 from diffpour.common.config import select_shape_meta
 from diffpour.common.json_logger import JsonLogger
+from diffpour.dataset.sim_pouring_dataset import make_sim_pouring_dataset
+from diffpour.policy.loading import config_from_checkpoint
 from diffpour.workspace.base_workspace import capture_rng_state, restore_rng_state
 from diffpour.workspace.config_util import checkpoint_run_dir, resolve_device
 
@@ -185,3 +189,13 @@ def test_device_auto_picks_cuda_only_when_available():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="CUDA is not available"):
             resolve_device("cuda")
+
+
+def test_checkpoints_naming_a_moved_component_still_load():
+    # Written before make_sim_pouring_dataset moved from diffpour.sim.dataset.
+    old = "task:\n  dataset:\n    _target_: diffpour.sim.dataset.make_sim_pouring_dataset\n"
+    checkpoint = Checkpoint(config_yaml=old, config_source_yaml=old)
+    for resolved in (False, True):
+        target = config_from_checkpoint(checkpoint, resolved=resolved).task.dataset._target_
+        assert target == "diffpour.dataset.sim_pouring_dataset.make_sim_pouring_dataset"
+        assert hydra.utils.get_method(target) is make_sim_pouring_dataset

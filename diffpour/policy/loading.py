@@ -7,6 +7,8 @@ observation adapter it was trained with (``policy.obs_adapter``).
 
 from __future__ import annotations
 
+import re
+
 import torch
 from omegaconf import DictConfig, OmegaConf
 
@@ -14,12 +16,28 @@ from diffpour.common.checkpoint import Checkpoint, CheckpointError
 from diffpour.common.config import apply_obs_variant, instantiate
 from diffpour.dataset.obs_adapter import OBS_ADAPTER_KEY, ObservationAdapter
 
+# Components that moved to another module: the configs of checkpoints written before still
+# name the old path.
+MOVED_TARGETS = {
+    "diffpour.sim.dataset.make_sim_pouring_dataset":
+        "diffpour.dataset.sim_pouring_dataset.make_sim_pouring_dataset",
+}
+
+
+def follow_moved_targets(config_yaml: str) -> str:
+    """``config_yaml`` with every ``_target_`` in :data:`MOVED_TARGETS` at its new path."""
+    for old, new in MOVED_TARGETS.items():
+        config_yaml = re.sub(rf"(\b_target_:\s*['\"]?){re.escape(old)}(?![\w.])",
+                             rf"\g<1>{new}", config_yaml)
+    return config_yaml
+
 
 def config_from_checkpoint(checkpoint: Checkpoint, resolved: bool = False) -> DictConfig:
     """The run config stored in a checkpoint, with its interpolations unless ``resolved``."""
     if resolved:
-        return OmegaConf.create(checkpoint.config_yaml)
-    cfg = OmegaConf.create(checkpoint.config_source_yaml or checkpoint.config_yaml)
+        return OmegaConf.create(follow_moved_targets(checkpoint.config_yaml))
+    source = checkpoint.config_source_yaml or checkpoint.config_yaml
+    cfg = OmegaConf.create(follow_moved_targets(source))
     # Checkpoints saved before shape_meta was an interpolation hold its value: derive it
     # again (the same value), so that it follows an eval override of task or obs.
     if "shape_meta" in cfg and not OmegaConf.is_interpolation(cfg, "shape_meta"):

@@ -4,7 +4,8 @@
 # 2-core CPU: row D of the study in reports/study_sim_low_dim.md, which lists what each
 # setting measured (reports/study_sim_low_dim_notes.md says why): absolute joint targets and
 # training-time noise on the joint state, hand poses and torque grasped the empty container
-# in 19 of 20 trials at 5,130 steps, where relative targets without noise (row B) did in 6.
+# in 19 of 20 trials at 5,130 steps (20 of 20, 3 left grasps and 1 pour started at 7,524),
+# where relative targets without noise (row B) did in 6.
 #
 #   python train.py +experiment=sim_low_dim
 #   python eval.py checkpoint=outputs/.../checkpoints/latest.ckpt

@@ -45,11 +45,12 @@ from diffpour.common.schema import (
     arm_joint_slice,
     gripper_column,
 )
+from diffpour.env_runner.grasp_diagnostics import CLOSED
 from diffpour.force.gravity import default_model
 from diffpour.policy.loading import config_from_checkpoint, load_policy
+from diffpour.sim.pouring_env import GRASPED
 
-GRASPED_CONTAINER = {"left": "source", "right": "target"}  # the simulator's task
-CLOSED = 0.5
+GRASPED_CONTAINER = dict(GRASPED)  # each arm and the container it grasps
 OPTIONS = ("dataset", "arm", "offsets", "shift", "num_inference_steps", "split", "json")
 SPLITS = ("train", "val")
 
@@ -100,15 +101,6 @@ def _windows_at(dataset, steps: np.ndarray) -> list[int]:
     return list(hits)
 
 
-def _ddim_like(scheduler) -> DDIMScheduler:
-    config = scheduler.config
-    return DDIMScheduler(num_train_timesteps=config.num_train_timesteps,
-                         beta_start=config.beta_start, beta_end=config.beta_end,
-                         beta_schedule=config.beta_schedule, clip_sample=config.clip_sample,
-                         prediction_type=config.prediction_type, set_alpha_to_one=True,
-                         steps_offset=0)
-
-
 def policy_response(policy, obs: dict[str, torch.Tensor], arm: str, shift: float,
                     num_inference_steps: int) -> dict[str, np.ndarray]:
     """Last executed target's hand x, y for ``obs`` and for the container moved by
@@ -148,7 +140,7 @@ def object_sensitivity(checkpoint: str | Path, dataset_path: str | None = None,
     if OBJECT_STATE not in cfg.shape_meta.obs:
         raise ValueError(f"{checkpoint}: the policy does not observe {OBJECT_STATE!r}")
     policy = load_policy(ckpt, cfg, source=str(checkpoint))
-    policy.noise_scheduler = _ddim_like(policy.noise_scheduler)
+    policy.noise_scheduler = DDIMScheduler.from_config(policy.noise_scheduler.config)
     dataset = instantiate(cfg.task.dataset)
     windows_from = dataset.get_validation_dataset() if split == "val" else dataset
     store = dataset.replay_buffer

@@ -40,7 +40,7 @@ def dataset_info(path: str | os.PathLike, frames: int = DEFAULT_FRAMES) -> dict[
         "episodes": buffer.n_episodes,
         "steps": buffer.n_steps,
         "episode_lengths": [int(n) for n in lengths],
-        "rate": _rate(buffer),
+        "rate": recording_rate(buffer),
         "keys": {key: _key_info(buffer, key, frames) for key in buffer.keys()},
         "attributes": {str(k): _summary(v) for k, v in sorted(buffer.attrs.items())},
     }
@@ -56,7 +56,7 @@ def _size_on_disk(path: Path) -> int:
     )
 
 
-def _rate(buffer: ReplayBuffer) -> dict[str, Any] | None:
+def recording_rate(buffer: ReplayBuffer) -> dict[str, Any] | None:
     """The clock of the episodes: from data/timestamp, else from a recorded rate attribute."""
     if "timestamp" in buffer and buffer.n_steps > 1:
         stamps = np.asarray(buffer["timestamp"][:], dtype=np.float64)

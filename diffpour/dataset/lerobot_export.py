@@ -40,7 +40,7 @@ from tqdm import tqdm
 from diffpour.common.cli import parse_path_and_options, run_command
 from diffpour.common.codecs import is_image_array
 from diffpour.common.replay_buffer import ReplayBuffer
-from diffpour.dataset.info import _rate
+from diffpour.dataset.info import recording_rate
 from diffpour.dataset.lerobot_format import (
     BOOKKEEPING,
     CHUNKS_SIZE,
@@ -118,7 +118,7 @@ def export_lerobot(
 
 def _resolve_fps(buffer: ReplayBuffer, store, fps: int | None) -> int:
     if fps is None:
-        rate = _rate(buffer)
+        rate = recording_rate(buffer)
         if not rate or not rate.get("hz"):
             raise LeRobotFormatError(f"{store}: the store records no rate; give fps=N")
         fps = round(rate["hz"])

@@ -39,7 +39,7 @@ from diffpour.common.schema import (
     ROBOT_STATE_DIM,
     arm_joint_slice,
 )
-from diffpour.dataset.info import _rate
+from diffpour.dataset.info import recording_rate
 
 DEFAULT_FPS = 10.0  # when the store records no rate and no fps= is given
 MIN_WIDTH = 720  # narrower camera rows are scaled up so the plots stay readable
@@ -253,7 +253,7 @@ def write_episode_video(
         if key not in found:
             raise ViewError(f"{path}: data/{key} is not a camera array (uint8 T x H x W x C)")
     if fps is None:
-        rate = _rate(buffer)
+        rate = recording_rate(buffer)
         fps = rate["hz"] if rate and rate.get("hz") else None
     if fps is None:
         print(f"view: {path} records no rate; {DEFAULT_FPS:g} fps (give fps= to change)",

@@ -48,3 +48,16 @@ def test_the_report_writes_a_table_and_a_learning_curve(tmp_path, capsys):
     assert out.with_suffix(".png").stat().st_size > 0
     rows = json.loads(out.with_suffix(".json").read_text())
     assert list(rows) == ["multi_view @ 15 min", "multi_view @ 30 min"]
+
+
+def test_append_keeps_the_rows_whose_logs_are_gone_and_replaces_a_repeated_label(tmp_path):
+    out = tmp_path / "study"
+    first = _write_run(tmp_path, "a", 15.0, successes=0)
+    main(["--out", str(out), f"A={first}", f"B={first}"])
+    first.unlink()  # the machine that ran row A is gone; its row stays in the JSON
+    second = _write_run(tmp_path, "c", 30.0, successes=2)
+    main(["--out", str(out), "--append", f"B={second}", f"C={second}"])
+    rows = json.loads(out.with_suffix(".json").read_text())
+    assert list(rows) == ["A", "B", "C"]
+    assert rows["A"]["subtasks"]["success"] == 0 and rows["B"]["subtasks"]["success"] == 2
+    assert "| C | 30.0 |" in out.with_suffix(".md").read_text()

@@ -10,6 +10,8 @@ training minutes).
         "relative, sample=outputs/.../eval_.../eval_log.json" ...
     python -m diffpour.analysis.study_report --out reports/curve --curve \\
         "multi_view_torque=runs/a/eval_15/eval_log.json,runs/a/eval_30/eval_log.json"
+    python -m diffpour.analysis.study_report --out reports/study_sim_low_dim --append \\
+        "E: new row=outputs/.../eval_log.json"      # adds to the rows already in the JSON
 """
 
 from __future__ import annotations
@@ -127,12 +129,28 @@ def _parse(items: Sequence[str]) -> dict[str, list[str]]:
     return parsed
 
 
+def _existing_rows(path: Path) -> dict:
+    if not path.is_file():
+        raise SystemExit(f"study_report: --append: {path} does not exist")
+    try:
+        rows = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise SystemExit(f"study_report: --append: {path} is not JSON ({exc})") from None
+    if not isinstance(rows, dict):
+        raise SystemExit(f"study_report: --append: {path} holds no table of rows")
+    return rows
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("rows", nargs="+", help="LABEL=path/to/eval_log.json[,more for --curve]")
     parser.add_argument("--out", required=True, help="output path without suffix")
     parser.add_argument("--curve", action="store_true",
                         help="each LABEL lists one run's snapshots: plot its learning curve")
+    parser.add_argument("--append", action="store_true",
+                        help="keep the rows already in OUT.json (their evaluation logs may be "
+                             "gone with the machine that ran them); a LABEL given again "
+                             "replaces its row")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -144,6 +162,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                 for label, runs in curves.items() for r in runs}
     else:
         rows = {label: study_row(paths[0]) for label, paths in parsed.items()}
+    if args.append:
+        rows = {**_existing_rows(out.with_suffix(".json")), **rows}
     table = format_study_table(rows)
     out.with_suffix(".md").write_text(table, encoding="utf-8")
     out.with_suffix(".json").write_text(json.dumps(rows, indent=2), encoding="utf-8")

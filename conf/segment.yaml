@@ -28,6 +28,29 @@ segmentation:
   min_joints: 2
   default_dt: 0.1  # step length when a dataset has no timestamps
 
+# Held mass of both arms, poured fraction and rho from joint torques
+# (diffpour.force.progress.ProgressConfig; bench_force_payload.py scores it). The recording's
+# servo settings must be the simulator's that recorded it (PouringEnvConfig).
+progress:
+  load: servo                # servo (the control periods replayed) | gravity (tau - g(q))
+  control_hz: 10.0           # PouringEnvConfig.control_hz
+  interpolate_targets: false  # PouringEnvConfig.interpolate_targets
+  lowpass_hz: 20.0           # PouringEnvConfig.torque_lowpass_hz
+  iterations: 3              # Gauss-Newton iterations per control period
+  carry_payload: true        # the replay carries the last held mass's inertia
+  mode: point                # point mass at the TCP | free_com (+ horizontal COM offset)
+  window: 3                  # steps per mass fit: the current one and those before it
+  max_fit_residual: 0.2      # [Nm] RMS misfit above which a step is no measurement
+  min_sensitivity: 0.5       # [Nm/kg]
+  gripper_closed: 0.5
+  lift_fraction: 0.5         # of the empty source: the left arm has lifted it
+  reference_delay_s: 1.0     # after the lift, before the fill is measured
+  reference_s: 1.0           # steps measured for the fill, each slower than
+  reference_speed: 0.05      # [rad/s] the left arm's fastest joint
+  # container masses: a dataset's attrs (source_/target_container_mass) override these
+  source_container_mass: 0.12
+  target_container_mass: 0.12
+
 # Ground truth from data/phase (simulated datasets): phases by name (the dataset's
 # attrs["phase_names"], else the scripted expert's) or by id. Motion onset = the pouring arm
 # leaves the idle phases (the right arm moves first); pour start / end = the pour phases

@@ -18,14 +18,21 @@ from diffpour.force.segmentation import EVENT_NAMES, KeyEvents
 
 # Empty source container of the simulated workcell [kg] (diffpour.sim.scene.SceneConfig).
 DEFAULT_CONTAINER_MASS = 0.12
-# The source's z in data/object_state (each container's pose [x y z qw qx qy qz]).
-SOURCE_Z = CONTAINERS.index("source") * POSE_DIM + 2
 
 
-def container_mass(attrs: Mapping) -> float:
-    """Mass of the empty source container [kg]: the dataset's ``source_container_mass``
-    attribute when recorded, else the simulated workcell's."""
-    return float(attrs.get("source_container_mass", DEFAULT_CONTAINER_MASS))
+def container_mass(attrs: Mapping, container: str = "source") -> float:
+    """Mass of an empty container [kg] ("source" or "target"): the dataset's
+    ``<container>_container_mass`` attribute when recorded, else the simulated workcell's."""
+    if container not in CONTAINERS:
+        raise ValueError(f"container must be one of {CONTAINERS}, found {container!r}")
+    return float(attrs.get(f"{container}_container_mass", DEFAULT_CONTAINER_MASS))
+
+
+def held_container(arm: str) -> str:
+    """The container the arm grasps in the simulated task (left: source, right: target)."""
+    from diffpour.sim.pouring_env import GRASPED
+
+    return dict(GRASPED)[arm]
 
 
 def grasp_index(episode: Mapping[str, np.ndarray], arm: str = "left",
@@ -108,21 +115,33 @@ def _fill_probe_env():
 
 def true_held_mass(episode: Mapping[str, np.ndarray], attrs: Mapping, episode_index: int = 0,
                    arm: str = "left", lift_threshold: float = 0.005) -> np.ndarray | None:
-    """Mass [kg] the pouring arm holds at each step: container + grains in it while the
-    gripper is closed and (where ``data/object_state`` gives the source pose) the container is
-    off the table by more than ``lift_threshold`` [m]; 0 otherwise. None without grain counts
-    and grain mass."""
-    if "grains_source" not in episode:
+    """Mass [kg] the arm holds at each step: its container (the left arm the source, the
+    right arm the target) and the grains in it while the gripper is closed and (where
+    ``data/object_state`` gives the container's pose) the container is off the table by more
+    than ``lift_threshold`` [m]; 0 otherwise. None without grain counts and grain mass."""
+    container = held_container(arm)
+    key = f"grains_{container}"
+    if key not in episode:
         return None
     mass = grain_mass(episode, attrs, episode_index)
     if mass is None:
         return None
-    content = np.asarray(episode["grains_source"], dtype=np.float64) * mass
+    content = np.asarray(episode[key], dtype=np.float64) * mass
     held = np.asarray(episode["robot_state"])[:, gripper_column(arm)] >= 0.5
     if "object_state" in episode:
-        source_z = np.asarray(episode["object_state"], dtype=np.float64)[:, SOURCE_Z]
-        held &= source_z > source_z[0] + lift_threshold
-    return np.where(held, container_mass(attrs) + content, 0.0)
+        z = CONTAINERS.index(container) * POSE_DIM + 2
+        height = np.asarray(episode["object_state"], dtype=np.float64)[:, z]
+        held &= height > height[0] + lift_threshold
+    return np.where(held, container_mass(attrs, container) + content, 0.0)
+
+
+def true_poured_fraction(episode: Mapping[str, np.ndarray]) -> np.ndarray | None:
+    """Share of the grains that have left the source at each step (0 .. 1); None without
+    grain counts."""
+    if "grains_source" not in episode:
+        return None
+    source = np.asarray(episode["grains_source"], dtype=np.float64)
+    return 1.0 - source / source[0] if source[0] > 0 else np.zeros_like(source)
 
 
 def ground_truth_events(

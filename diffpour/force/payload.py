@@ -41,6 +41,7 @@ class PayloadEstimate:
     mass: np.ndarray  # (T,) [kg]
     com_offset: np.ndarray | None  # (T, 2) horizontal offset [m] of the COM (free_com only)
     sensitivity: np.ndarray  # (T,) |d tau / d m| [Nm/kg] of the window: how well m is seen
+    fit_residual: np.ndarray  # (T,) RMS misfit [Nm] of the window's equations: other forces
 
 
 def payload_regressor(arm_model: ArmModel, q: np.ndarray, mode: str = "point",
@@ -63,14 +64,16 @@ def payload_regressor(arm_model: ArmModel, q: np.ndarray, mode: str = "point",
 
 def estimate_payload(residual: np.ndarray, q: np.ndarray, arm_model: ArmModel | None = None,
                      mode: str = "point", offset=None, window: int = 1, joints=None,
-                     min_sensitivity: float = 0.5) -> PayloadEstimate:
+                     min_sensitivity: float = 0.5, trailing: bool = False) -> PayloadEstimate:
     """Least-squares held mass per step from one arm's residual torque (T, 7).
 
-    ``window`` steps centred on each step are solved together (averages noise; in
-    ``free_com`` mode the COM offset is taken in the base frame, so keep the window short
-    against the arm's rotation); ``joints`` (1-based) restricts the equations to some joints;
-    steps whose mass sensitivity ||d tau / d m|| is below ``min_sensitivity`` [Nm/kg] give NaN
-    instead of a guess.
+    ``window`` steps centred on each step (``trailing``: the step and the ones before it, so
+    that no step uses later ones) are solved together (averages noise; in ``free_com`` mode
+    the COM offset is taken in the base frame, so keep the window short against the arm's
+    rotation); ``joints`` (1-based) restricts the equations to some joints; steps whose mass
+    sensitivity ||d tau / d m|| is below ``min_sensitivity`` [Nm/kg] give NaN instead of a
+    guess. The fit's RMS misfit tells a held mass (small) from other forces, such as the
+    containers pressing on each other (large).
     """
     residual = np.asarray(residual, dtype=np.float64).reshape(-1, JOINTS_PER_ARM)
     q = np.asarray(q, dtype=np.float64).reshape(-1, JOINTS_PER_ARM)
@@ -86,9 +89,10 @@ def estimate_payload(residual: np.ndarray, q: np.ndarray, arm_model: ArmModel | 
     # normal equations per step, summed over the window with cumulative sums
     normal = np.einsum("tjk,tjl->tkl", regressor, regressor)
     rhs = np.einsum("tjk,tj->tk", regressor, residual)
-    normal_w = _window_sum(normal, window)
-    rhs_w = _window_sum(rhs, window)
-    count = _window_sum(np.ones(len(q)), window)
+    normal_w = _window_sum(normal, window, trailing)
+    rhs_w = _window_sum(rhs, window, trailing)
+    square_w = _window_sum(np.einsum("tj,tj->t", residual, residual), window, trailing)
+    count = _window_sum(np.ones(len(q)), window, trailing)
     sensitivity = np.sqrt(normal_w[:, 0, 0] / count)
     theta = np.full(rhs_w.shape, np.nan)
     ok = sensitivity >= min_sensitivity
@@ -101,16 +105,22 @@ def estimate_payload(residual: np.ndarray, q: np.ndarray, arm_model: ArmModel | 
     if mode == "free_com":
         with np.errstate(divide="ignore", invalid="ignore"):
             com = theta[:, 1:3] / mass[:, None]
-    return PayloadEstimate(mass, com, sensitivity)
+    # |A theta - b|^2 summed over the window, from the normal equations
+    misfit = (np.einsum("tk,tkl,tl->t", theta, normal_w, theta)
+              - 2.0 * np.einsum("tk,tk->t", theta, rhs_w) + square_w)
+    rows = count * regressor.shape[1]
+    fit_residual = np.sqrt(np.clip(misfit, 0.0, None) / rows)
+    return PayloadEstimate(mass, com, sensitivity, fit_residual)
 
 
-def _window_sum(x: np.ndarray, window: int) -> np.ndarray:
-    """Sum of ``window`` steps centred on each step (shorter at the ends)."""
+def _window_sum(x: np.ndarray, window: int, trailing: bool = False) -> np.ndarray:
+    """Sum of ``window`` steps centred on each step, or ending at it (``trailing``);
+    shorter at the ends."""
     window = max(int(window), 1)
     if window == 1:
         return x.copy()
     csum = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
-    half = window // 2
+    half = window - 1 if trailing else window // 2
     idx = np.arange(len(x))
     lo = np.clip(idx - half, 0, len(x))
     hi = np.clip(idx - half + window, 0, len(x))

@@ -12,7 +12,12 @@ import torch
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
 from diffpour.dataset.sim_pouring_dataset import make_sim_pouring_dataset
-from diffpour.sim.collect import ATTRS_KEY, SIM_VERSION, collect_demonstrations
+from diffpour.sim.collect import (
+    ATTRS_KEY,
+    SIM_VERSION,
+    TORQUE_RECORDING_KEY,
+    collect_demonstrations,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE = (48, 64)
@@ -66,6 +71,9 @@ def test_store_has_the_dataset_schema(store):
     assert fill["n_grains"] == total and 0.10 <= fill["fill_mass"] <= 0.30
     assert state["sim_version"] == SIM_VERSION
     assert rb.attrs["source_container_mass"] > 0 and rb.attrs["phase_names"][0] == "RIGHT_REACH"
+    assert rb.attrs[TORQUE_RECORDING_KEY] == {"control_hz": 10.0, "interpolate_targets": False,
+                                              "torque_lowpass_hz": 20.0,
+                                              "torque_noise_std": 0.05}
 
 
 @pytest.mark.slow
@@ -136,6 +144,24 @@ def test_collection_refuses_to_append_to_a_store_it_did_not_collect(tmp_path):
     with pytest.raises(ValueError, match="did not collect"):
         collect_demonstrations(recorded, n_episodes=3, render_size=(24, 32), progress=False)
     assert ReplayBuffer.open(recorded).n_episodes == 2  # nothing was added
+
+
+def test_collection_refuses_to_mix_torque_recordings(tmp_path):
+    from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+
+    path = write_synthetic_pouring_dataset(tmp_path / "ramped.zarr", n_episodes=2,
+                                           episode_length=12, image_shape=(24, 32))
+    rb = ReplayBuffer.open(path, mode="a")
+    rb.attrs[ATTRS_KEY] = {"sim_version": SIM_VERSION, "tried": [0, 1],
+                           "episode_seeds": [0, 1], "episode_fill": [{}, {}], "failures": {}}
+    ramped = {"control_hz": 10.0, "interpolate_targets": True, "torque_lowpass_hz": 20.0,
+              "torque_noise_std": 0.05}
+    rb.attrs[TORQUE_RECORDING_KEY] = ramped
+    # held targets (the default) would make a store the servo replay cannot read in one way
+    with pytest.raises(ValueError, match="interpolate_targets': True"):
+        collect_demonstrations(path, n_episodes=3, render_size=(24, 32), progress=False)
+    assert ReplayBuffer.open(path).n_episodes == 2
+    assert ReplayBuffer.open(path).attrs[TORQUE_RECORDING_KEY] == ramped
 
 
 @pytest.mark.slow

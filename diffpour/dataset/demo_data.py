@@ -8,6 +8,7 @@ synthetic dataset (no ground truth); ``"auto"`` tries the simulator first.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
 from pathlib import Path
 
 from diffpour.common.replay_buffer import ReplayBuffer
@@ -16,12 +17,13 @@ SOURCES = ("auto", "sim", "synthetic")
 
 
 def collect_with_simulator(path: Path, n_episodes: int, seed: int = 0, n_workers: int = 1,
-                           cameras: bool = True) -> dict:
+                           cameras: bool = True, env_kwargs: Mapping | None = None) -> dict:
     """Scripted demonstrations at ``path`` (tops up an interrupted or smaller collection).
     Images are rendered tiny (24 x 32), or not at all with ``cameras=False``: the force
-    analysis does not need them."""
+    analysis does not need them. ``env_kwargs``: other PouringEnvConfig fields (e.g.
+    ``interpolate_targets``)."""
     collect = importlib.import_module("diffpour.sim.collect")
-    env_kwargs = {} if cameras else {"cameras": ()}
+    env_kwargs = {**(env_kwargs or {}), **({} if cameras else {"cameras": ()})}
     return collect.collect_demonstrations(output=str(path), n_episodes=n_episodes,
                                           seed_offset=seed, n_workers=n_workers,
                                           render_size=(24, 32), env_kwargs=env_kwargs)
@@ -36,10 +38,12 @@ def _write_synthetic(path: Path, n_episodes: int, seed: int) -> None:
 
 def ensure_demo_dataset(path: str | Path, n_episodes: int = 2, source: str = "auto",
                         seed: int = 0, n_workers: int = 1, cameras: bool = True,
-                        top_up: bool = False) -> tuple[Path, str]:
+                        top_up: bool = False,
+                        env_kwargs: Mapping | None = None) -> tuple[Path, str]:
     """Return ``(path, how)``: the existing dataset at ``path`` ("existing"), or one made by
-    the simulator ("sim") or the synthetic generator ("synthetic"). With ``top_up`` a
-    simulated collection with fewer than ``n_episodes`` episodes is completed."""
+    the simulator ("sim", with ``env_kwargs`` for its PouringEnvConfig) or the synthetic
+    generator ("synthetic"). With ``top_up`` a simulated collection with fewer than
+    ``n_episodes`` episodes is completed."""
     if source not in SOURCES:
         raise ValueError(f"dataset source must be one of {SOURCES}, found {source!r}")
     path = Path(path)
@@ -47,7 +51,7 @@ def ensure_demo_dataset(path: str | Path, n_episodes: int = 2, source: str = "au
         rb = ReplayBuffer.open(path, mode="r")
         simulated = "phase" in rb
         if top_up and simulated and rb.n_episodes < n_episodes and source != "synthetic":
-            collect_with_simulator(path, n_episodes, seed, n_workers, cameras)
+            collect_with_simulator(path, n_episodes, seed, n_workers, cameras, env_kwargs)
             return path, "sim"
         if rb.n_episodes == 0:
             raise ValueError(f"dataset {path} exists but holds no episodes")
@@ -61,7 +65,7 @@ def ensure_demo_dataset(path: str | Path, n_episodes: int = 2, source: str = "au
                 raise RuntimeError(f"the simulator's collection is not available: {err}") from err
         else:
             del collect
-            collect_with_simulator(path, n_episodes, seed, n_workers, cameras)
+            collect_with_simulator(path, n_episodes, seed, n_workers, cameras, env_kwargs)
             return path, "sim"
     _write_synthetic(path, n_episodes, seed)
     return path, "synthetic"

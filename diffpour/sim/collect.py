@@ -8,8 +8,10 @@ tried, successful or not, are skipped). Failed demonstrations are not stored; th
 says how many failed and why. Workers are separate processes, each with its own simulator.
 
 The store's attributes record the collection (``sim_collection``: seeds tried, the seed,
-fill mass [kg] and grain count of every episode, failures), the containers' masses and the
-expert's phase names, so the force analysis needs no replay of the simulator.
+fill mass [kg] and grain count of every episode, failures), the containers' masses, the
+expert's phase names and the settings that shaped the joint torque (``torque_recording``:
+control rate, interpolated targets, sensor noise and filter), so the force analysis needs no
+replay of the simulator; a store never mixes two such settings.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from diffpour.common import schema
 from diffpour.common.replay_buffer import ReplayBuffer
 
 ATTRS_KEY = "sim_collection"
+TORQUE_RECORDING_KEY = "torque_recording"
 # Raised whenever a change to the simulator or the expert changes the demonstrations, so a
 # store never mixes episodes of two versions.
 SIM_VERSION = 4
@@ -84,8 +87,22 @@ def _open_store(output: str | os.PathLike) -> ReplayBuffer:
     return ReplayBuffer.create(path)
 
 
+def torque_recording(env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """The simulator settings that shape ``joint_torque`` (the servo's targets, the sensor's
+    noise and filter): the force analysis replays the servo with them."""
+    from diffpour.sim.pouring_env import PouringEnvConfig
+
+    cfg = PouringEnvConfig(**env_kwargs)
+    return {"control_hz": float(cfg.control_hz),
+            "interpolate_targets": bool(cfg.interpolate_targets),
+            "torque_lowpass_hz": (None if cfg.torque_lowpass_hz is None
+                                  else float(cfg.torque_lowpass_hz)),
+            "torque_noise_std": float(cfg.torque_noise_std)}
+
+
 def _describe_scene(rb: ReplayBuffer, env_kwargs: Mapping[str, Any]) -> None:
-    """Constants of the collection the force analysis reads: container masses, phase names."""
+    """Constants of the collection the force analysis reads: container masses, phase names,
+    the torque recording's settings."""
     from diffpour.sim.expert import Phase
     from diffpour.sim.pouring_env import PouringEnvConfig
 
@@ -93,6 +110,7 @@ def _describe_scene(rb: ReplayBuffer, env_kwargs: Mapping[str, Any]) -> None:
     rb.attrs["source_container_mass"] = float(scene.source.mass)
     rb.attrs["target_container_mass"] = float(scene.target.mass)
     rb.attrs["phase_names"] = [phase.name for phase in Phase]
+    rb.attrs[TORQUE_RECORDING_KEY] = torque_recording(env_kwargs)
 
 
 def _seeds(start: int, tried: set[int]) -> Iterator[int]:
@@ -162,6 +180,14 @@ def collect_demonstrations(
             f"collect: {output} holds {rb.n_episodes} demonstrations of simulator version "
             f"{found_version}, this is version {SIM_VERSION}; collect into a new path (or "
             "delete the old store) rather than mixing the two."
+        )
+    recorded = rb.attrs.get(TORQUE_RECORDING_KEY)
+    if rb.n_episodes > 0 and recorded is not None and dict(recorded) != torque_recording(
+            env_kwargs):
+        # The servo replay of diffpour.force needs one setting per store.
+        raise ValueError(
+            f"collect: {output} holds demonstrations recorded with {dict(recorded)}, this "
+            f"collection would record {torque_recording(env_kwargs)}; collect into a new path."
         )
     state["sim_version"] = SIM_VERSION
     _describe_scene(rb, env_kwargs)

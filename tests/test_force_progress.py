@@ -1,14 +1,19 @@
 """Held mass of both arms, poured fraction and rho from joint torques, step by step: on
 synthetic torques of a held still pour (gravity load) and on a moving arm (servo replay)."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from force_helpers import arm_targets, record_arm
 
 from diffpour.common.schema import arm_joint_slice, gripper_column
+from diffpour.force.evaluation import held_mass_errors, progress_config_for
 from diffpour.force.gravity import default_model
 from diffpour.force.load import load_torque
 from diffpour.force.progress import ProgressConfig, ProgressTracker, pour_progress
+from diffpour.force.servo import ServoRecording
+from diffpour.sim.collect import TORQUE_RECORDING_KEY
 
 CONTAINER = 0.12
 FILL = 0.24
@@ -142,10 +147,41 @@ def test_load_torque_methods_of_an_episode():
     np.testing.assert_array_equal(servo[0], servo[1])
     assert np.sqrt(np.mean(servo[2:] ** 2)) < 0.1 < np.sqrt(np.mean(gravity[2:] ** 2))
     inverse = load_torque(state, torque, "left", "inverse", timestamps=np.arange(n) * 0.1)
-    assert inverse.shape == (n, 7)
+    # 10 Hz differences miss the servo's transient inside each period: about nothing removed
+    inside = slice(2, -2)  # central differences
+    assert np.sqrt(np.mean(inverse[inside] ** 2)) > 0.8 * np.sqrt(np.mean(gravity[inside] ** 2))
     with pytest.raises(ValueError, match="timestamps"):
         load_torque(state, torque, "left", "inverse")
     with pytest.raises(ValueError, match="action"):
         load_torque(state, torque, "left", "servo")
     with pytest.raises(ValueError, match="method"):
         load_torque(state, torque, "left", "wrench")
+
+
+def test_the_config_follows_the_torque_recording_a_store_describes():
+    store = SimpleNamespace(attrs={
+        "source_container_mass": 0.2,
+        TORQUE_RECORDING_KEY: {"control_hz": 20.0, "interpolate_targets": True,
+                               "torque_lowpass_hz": None, "torque_noise_std": 0.0}})
+    cfg = progress_config_for(store, {"window": 4, "interpolate_targets": False})
+    assert (cfg.control_hz, cfg.interpolate_targets, cfg.lowpass_hz, cfg.window) == (
+        20.0, True, None, 4)  # the store's recording wins over the config's
+    assert (cfg.source_container_mass, cfg.target_container_mass) == (0.2, CONTAINER)
+    assert cfg.recording == ServoRecording(20.0, True, None, cfg.iterations)
+    assert not progress_config_for(store, interpolate_targets=False).interpolate_targets
+    assert not progress_config_for(SimpleNamespace(attrs={})).interpolate_targets
+
+
+def test_held_mass_errors_score_each_arm_where_it_holds():
+    n = 10
+    held = [np.r_[np.zeros(2), np.full(8, 0.4)], np.full(n, 0.2)]
+    estimate = np.stack([held[0] * 1.1, held[1] * 0.8], axis=1)
+    estimate[:2, 0] = 5.0  # the left holds nothing there: not scored
+    estimate[3, 0] = np.nan  # no estimate: not scored
+    pour = np.arange(n) >= 5
+    still = [np.arange(n) < 5, np.ones(n, dtype=bool)]
+    errors = held_mass_errors(estimate, held, pour, still, source_mass=CONTAINER)
+    assert errors.pour == pytest.approx((0.1, 0.2))
+    assert errors.still == pytest.approx((0.1, 0.2))
+    # grains 0.28 kg, estimated 0.44 - 0.12
+    assert errors.grain_pour == pytest.approx(0.04 / 0.28)

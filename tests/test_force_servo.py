@@ -57,10 +57,9 @@ def test_interpolated_targets_need_the_recordings_setting():
 def test_estimate_runs_the_episode_without_a_payload(held_targets):
     q, tau, targets, _ = held_targets
     estimate = ServoReplay(ArmModel()).estimate(q, tau, targets, np.ones(len(q)))
-    assert np.all(np.isnan(estimate.load_torque[0]))
+    assert estimate.shape == q.shape and np.all(np.isnan(estimate[0]))
     expected = _replay(q, tau, targets, False, 0.0)
-    np.testing.assert_allclose(estimate.load_torque[1:], expected[1:], atol=1e-9)
-    assert estimate.joint_speed.shape == q.shape
+    np.testing.assert_allclose(estimate[1:], expected[1:], atol=1e-9)
 
 
 def test_bad_input_is_refused():

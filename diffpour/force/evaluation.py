@@ -27,7 +27,13 @@ from diffpour.force.ground_truth import (
 from diffpour.force.payload import estimate_held_mass
 from diffpour.force.progress import ProgressConfig, pour_progress
 from diffpour.force.segmentation import SegmentationConfig, segment_episode
-from diffpour.force.wrench import mass_from_wrench, mass_increment_indices, mass_table_from_wrench
+from diffpour.force.wrench import (
+    mass_from_wrench,
+    mass_increment_indices,
+    mass_table_from_wrench,
+    pouring_ratio,
+)
+from diffpour.sim.collect import TORQUE_RECORDING_KEY
 
 
 def truth_events_of(replay_buffer, episode: dict, idle_phases: Sequence, pour_phases: Sequence):
@@ -144,14 +150,27 @@ def _increment_error(estimate: np.ndarray, truth: np.ndarray, samples: np.ndarra
 
 # Joint speed [rad/s] below which an arm counts as holding its container still.
 STILL_SPEED = 0.01
+# The estimate the library had before the progress tracker: the gravity residual through the
+# TCP's Jacobian, a point mass over a centred 5-step window (bench_force_payload.py's "point").
+TODAY = {"mode": "point", "window": 5}
+
+
+@dataclass
+class HeldMassErrors:
+    """Mean relative errors of a held-mass estimate (T, 2) [left, right], as fractions."""
+
+    pour: tuple[float, float]  # between the true pour start and end, where the arm holds
+    still: tuple[float, float]  # wherever the arm holds its container still
+    grain_pour: float  # left: grains (held - empty source) where >= 10 % of the fill is left
 
 
 @dataclass
 class ProgressScore:
-    """Errors of one episode's progress estimate (relative errors and rho as fractions)."""
+    """Errors of one episode's progress estimate, and of today's estimate for comparison."""
 
-    held_mass_error_pour: tuple[float, float]  # left, right: mean |m - m_true| / m_true
-    held_mass_error_still: tuple[float, float]  # the same where the arm holds still
+    held_mass: HeldMassErrors
+    today: HeldMassErrors  # the TODAY estimate on the same steps
+    wrench_held_mass_pour: float  # the left's held mass from the estimated wrench |F| / g
     measured_share_pour: tuple[float, float]  # share of the pour's steps that measure
     poured_fraction_mae: float  # mean |f - f_true| during the pour
     poured_fraction_mae_held: float  # the same from the lift to the episode's end
@@ -162,17 +181,41 @@ class ProgressScore:
 
 
 def progress_config_for(replay_buffer, cfg=None, **overrides) -> ProgressConfig:
-    """``cfg`` (a mapping, e.g. conf/segment.yaml's ``progress``) with the container masses
-    the dataset records."""
+    """``cfg`` (a mapping, e.g. conf/segment.yaml's ``progress``) with what the dataset
+    records (the container masses; the servo settings of a simulated collection, which the
+    replay must match), then ``overrides``."""
     attrs = replay_buffer.attrs
-    masses = {f"{c}_container_mass": container_mass(attrs, c) for c in ("source", "target")}
-    return ProgressConfig.from_mapping(cfg, **{**masses, **overrides})
+    recorded = {f"{c}_container_mass": container_mass(attrs, c) for c in ("source", "target")}
+    servo = attrs.get(TORQUE_RECORDING_KEY)
+    if servo is not None:
+        recorded.update(control_hz=servo["control_hz"],
+                        interpolate_targets=servo["interpolate_targets"],
+                        lowpass_hz=servo["torque_lowpass_hz"])
+    return ProgressConfig.from_mapping(cfg, **{**recorded, **overrides})
+
+
+def held_mass_errors(estimate: np.ndarray, held: Sequence[np.ndarray], pour: np.ndarray,
+                     still: Sequence[np.ndarray], source_mass: float) -> HeldMassErrors:
+    """Errors of a held-mass estimate (T, 2) against the true held masses of both arms."""
+    pour_errors, still_errors = [], []
+    for k in range(len(ARMS)):
+        holds = (held[k] > 0) & np.isfinite(estimate[:, k])
+        pour_errors.append(_mean_rel(estimate[pour & holds, k], held[k][pour & holds]))
+        steady = still[k] & holds
+        still_errors.append(_mean_rel(estimate[steady, k], held[k][steady]))
+    grains = held[0] - source_mass
+    on_pour = pour & (held[0] > 0)
+    fill = float(grains[on_pour][0]) if on_pour.any() else float("nan")
+    seen = on_pour & (grains >= 0.1 * fill) & np.isfinite(estimate[:, 0])
+    grain_error = _mean_rel(estimate[seen, 0] - source_mass, grains[seen])
+    return HeldMassErrors(tuple(pour_errors), tuple(still_errors), grain_error)
 
 
 def progress_errors(replay_buffer, episode_index: int, cfg: ProgressConfig,
                     idle_phases: Sequence, pour_phases: Sequence) -> ProgressScore | None:
-    """The progress estimate against the simulator's ground truth; None without grain
-    counts, grain mass or a pour in the phase labels."""
+    """The progress estimate against the simulator's ground truth, with today's estimate
+    scored on the same steps; None without grain counts, grain mass or a pour in the phase
+    labels."""
     episode = replay_buffer.get_episode(episode_index)
     attrs = replay_buffer.attrs
     truth = truth_events_of(replay_buffer, episode, idle_phases, pour_phases)
@@ -182,52 +225,41 @@ def progress_errors(replay_buffer, episode_index: int, cfg: ProgressConfig,
         return None
     pour = np.zeros(len(fraction), dtype=bool)
     pour[int(truth.indices[1]):int(truth.indices[2])] = True
-    progress = pour_progress(episode, cfg)
     t = np.asarray(episode["timestamp"], dtype=np.float64)
     state = np.asarray(episode["robot_state"], dtype=np.float64)
-    errors = {"held_mass_error_pour": [], "held_mass_error_still": [],
-              "measured_share_pour": []}
-    for k, arm in enumerate(ARMS):
-        speed = np.abs(np.gradient(state[:, arm_joint_slice(arm)], t, axis=0)).max(axis=1)
-        holds = held[k] > 0
-        estimate = progress.held_mass[:, k]
-        errors["held_mass_error_pour"].append(_mean_rel(estimate[pour & holds],
-                                                        held[k][pour & holds]))
-        still = holds & (speed < STILL_SPEED)
-        errors["held_mass_error_still"].append(_mean_rel(estimate[still], held[k][still]))
-        errors["measured_share_pour"].append(float(np.mean(progress.measured[pour & holds, k]))
-                                             if np.any(pour & holds) else float("nan"))
+    still = [(held[k] > 0) & (np.abs(np.gradient(state[:, arm_joint_slice(arm)], t, axis=0))
+                              .max(axis=1) < STILL_SPEED) for k, arm in enumerate(ARMS)]
+    source_mass = container_mass(attrs, "source")
+    progress = pour_progress(episode, cfg)
+    today = np.stack([estimate_held_mass(state, episode["joint_torque"], arm, **TODAY).mass
+                      for arm in ARMS], axis=1)
+    measured = [float(np.mean(progress.measured[pour & (held[k] > 0), k]))
+                if np.any(pour & (held[k] > 0)) else float("nan") for k in range(len(ARMS))]
     lifted = np.flatnonzero(held[0] > 0)
     after_lift = np.arange(len(fraction)) >= (lifted[0] if len(lifted) else len(fraction))
-    fill_true = float(held[0][lifted[0]] - container_mass(attrs, "source")) if len(
-        lifted) else float("nan")
-    rho_true = held[0] / (container_mass(attrs, "source") + fill_true)
+    fill_true = float(held[0][lifted[0]] - source_mass) if len(lifted) else float("nan")
+    rho_true = pouring_ratio(held[0], source_mass, fill_true)
     rho_steps = (held[0] > 0) & np.isfinite(progress.rho)
-    rho_wrench = _wrench_rho(episode, progress)
+    wrench = (mass_from_wrench(episode["ee_wrench"], "left") if "ee_wrench" in episode
+              else np.full(len(fraction), np.nan))
+    # the wrench's own fill, measured on the tracker's reference steps
+    rho_wrench = (pouring_ratio(wrench, source_mass,
+                                np.median(wrench[slice(*progress.reference)]) - source_mass)
+                  if progress.reference is not None else np.full(len(fraction), np.nan))
+    left_pour = pour & (held[0] > 0)
     return ProgressScore(
-        held_mass_error_pour=tuple(errors["held_mass_error_pour"]),
-        held_mass_error_still=tuple(errors["held_mass_error_still"]),
-        measured_share_pour=tuple(errors["measured_share_pour"]),
-        poured_fraction_mae=float(np.mean(np.abs(progress.poured_fraction[pour]
-                                                 - fraction[pour]))),
-        poured_fraction_mae_held=float(np.mean(np.abs(progress.poured_fraction[after_lift]
-                                                      - fraction[after_lift]))),
+        held_mass=held_mass_errors(progress.held_mass, held, pour, still, source_mass),
+        today=held_mass_errors(today, held, pour, still, source_mass),
+        wrench_held_mass_pour=_mean_rel(wrench[left_pour], held[0][left_pour]),
+        measured_share_pour=tuple(measured),
+        poured_fraction_mae=_mean_abs(progress.poured_fraction[pour] - fraction[pour]),
+        poured_fraction_mae_held=_mean_abs(progress.poured_fraction[after_lift]
+                                           - fraction[after_lift]),
         rho_mae=_mean_abs(progress.rho[rho_steps] - rho_true[rho_steps]),
         rho_mae_wrench=_mean_abs(rho_wrench[rho_steps] - rho_true[rho_steps]),
         fill_error=abs(progress.fill_mass - fill_true) / fill_true,
         n_pour_steps=int(pour.sum()),
     )
-
-
-def _wrench_rho(episode: dict, progress) -> np.ndarray:
-    """rho from the estimated wrench |F| / g with the same reference steps as the torque's
-    (NaN without a wrench or a reference)."""
-    n = len(progress.rho)
-    if "ee_wrench" not in episode or progress.reference is None:
-        return np.full(n, np.nan)
-    mass = mass_from_wrench(episode["ee_wrench"], "left")
-    start, stop = progress.reference
-    return mass / np.median(mass[start:stop])
 
 
 def _mean_abs(x: np.ndarray) -> float:

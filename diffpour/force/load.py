@@ -5,8 +5,8 @@ Three estimates from a recorded episode (robot_state (T, 16), joint_torque (T, 1
 - ``gravity``: tau - g(q), exact for a load held still;
 - ``inverse``: tau minus the model's inverse dynamics with joint speed and acceleration
   differenced from q at the recording rate (10 Hz). Those differences average over a control
-  period and miss the servo's transient inside it, so on the simulator's default recordings
-  this removes about nothing (``benchmarks/bench_force_payload.py``);
+  period and miss the servo's transient inside it, so on a recording with held targets
+  (the simulator's default) this removes about nothing (``tests/test_force_progress.py``);
 - ``servo``: the control periods replayed with the servo and the arm's dynamics
   (:mod:`diffpour.force.servo`); needs the joint targets sent (``action``).
 """
@@ -21,7 +21,7 @@ from diffpour.common.schema import (
     arm_joint_slice,
     gripper_column,
 )
-from diffpour.force.gravity import DualArmModel, default_model
+from diffpour.force.gravity import DualArmModel, default_model, residual_torque
 from diffpour.force.servo import ServoRecording, ServoReplay
 
 LOAD_METHODS = ("gravity", "inverse", "servo")
@@ -42,37 +42,29 @@ def load_torque(robot_state: np.ndarray, joint_torque: np.ndarray, arm: str,
     servo settings (default: the simulator's defaults); ``servo`` copies its second step into
     the first, which ends no control period."""
     check_load_method(method)
+    model = model or default_model()
+    if method in ("gravity", "inverse"):
+        # the dataset's residual torque (diffpour.force.gravity), of this arm
+        return residual_torque(robot_state, joint_torque, model, method,
+                               timestamps)[:, arm_joint_slice(arm)].astype(np.float64)
     state = np.asarray(robot_state, dtype=np.float64)
     torque = np.asarray(joint_torque, dtype=np.float64)
     if state.ndim != 2 or state.shape[1] != ROBOT_STATE_DIM or torque.shape != (
             len(state), N_ARM_JOINTS):
         raise ValueError(f"robot_state must be (T, {ROBOT_STATE_DIM}) and joint_torque "
                          f"(T, {N_ARM_JOINTS}), found {state.shape} and {torque.shape}")
-    model = model or default_model()
-    arm_model = model.arms[arm]
     joints = arm_joint_slice(arm)
-    q, tau, grip = state[:, joints], torque[:, joints], state[:, gripper_column(arm)]
-    if method == "gravity":
-        return tau - arm_model.gravity_torque(q, grip)
-    if method == "inverse":
-        if timestamps is None:
-            raise ValueError("load torque 'inverse' needs the episode's timestamps")
-        t = np.asarray(timestamps, dtype=np.float64).reshape(-1)
-        if len(t) != len(q) or len(t) < 3:
-            raise ValueError(f"timestamps must have the episode's {len(q)} (>= 3) steps, "
-                             f"found {len(t)}")
-        qd = np.gradient(q, t, axis=0)
-        return tau - arm_model.inverse_dynamics(q, qd, np.gradient(qd, t, axis=0), grip)
     if action is None:
         raise ValueError("load torque 'servo' needs the joint targets sent (the episode's "
                          "'action')")
     action = np.asarray(action, dtype=np.float64)
-    if action.ndim != 2 or len(action) != len(q) or action.shape[1] < N_ARM_JOINTS:
-        raise ValueError(f"action must be (T, >= {N_ARM_JOINTS}) with T = {len(q)}, found "
+    if action.ndim != 2 or len(action) != len(state) or action.shape[1] < N_ARM_JOINTS:
+        raise ValueError(f"action must be (T, >= {N_ARM_JOINTS}) with T = {len(state)}, found "
                          f"{action.shape}")
-    if len(q) < 2:
+    if len(state) < 2:
         raise ValueError("load torque 'servo' needs at least 2 steps (one control period)")
-    load = ServoReplay(arm_model, recording).estimate(q, tau, action[:, joints], grip)
-    out = load.load_torque
+    replay = ServoReplay(model.arms[arm], recording)
+    out = replay.estimate(state[:, joints], torque[:, joints], action[:, joints],
+                          state[:, gripper_column(arm)])
     out[0] = out[1]
     return out

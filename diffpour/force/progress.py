@@ -37,9 +37,10 @@ from diffpour.common.schema import (
     gripper_column,
 )
 from diffpour.force.gravity import DualArmModel, default_model
-from diffpour.force.load import check_load_method
+from diffpour.force.load import check_load_method, load_torque
 from diffpour.force.payload import MODES, estimate_payload
 from diffpour.force.servo import ServoRecording, ServoReplay
+from diffpour.force.wrench import pouring_ratio
 
 
 @dataclass(frozen=True)
@@ -123,7 +124,7 @@ class _ArmMass:
     """One arm's held mass, step by step."""
 
     def __init__(self, arm: str, model: DualArmModel, cfg: ProgressConfig):
-        self.arm, self.cfg = arm, cfg
+        self.arm, self.cfg, self.model = arm, cfg, model
         self.arm_model = model.arms[arm]
         self.joints = arm_joint_slice(arm)
         self.servo = ServoReplay(self.arm_model, cfg.recording) if cfg.load == "servo" else None
@@ -140,9 +141,7 @@ class _ArmMass:
             self._load = self._gravity_load(state, torque)
 
     def _gravity_load(self, state, torque) -> np.ndarray:
-        q = state[self.joints]
-        return torque[self.joints] - self.arm_model.gravity_torque(q, state[gripper_column(
-            self.arm)])
+        return load_torque(state[None], torque[None], self.arm, "gravity", model=self.model)[0]
 
     def update(self, state: np.ndarray, torque: np.ndarray,
                previous_action: np.ndarray | None) -> tuple[float, bool, np.ndarray]:
@@ -188,7 +187,7 @@ class ProgressTracker:
     def reset(self, robot_state: np.ndarray, joint_torque: np.ndarray) -> dict:
         self.step = -1
         self.lifted_at: int | None = None
-        self.samples: list[tuple[float, float]] = []
+        self.samples: list[tuple[int, float, float]] = []  # (step, left, right)
         self.reference: tuple[int, int] | None = None
         self.fill = float("nan")
         self.baseline = (float("nan"), float("nan"))
@@ -223,7 +222,7 @@ class ProgressTracker:
         rho = float("nan")
         if np.isfinite(self.fill):
             self.fraction = self._fraction(masses, state)
-            rho = masses[0] / (self.baseline[0])
+            rho = float(pouring_ratio(masses[0], self.cfg.source_container_mass, self.fill))
         return {"held_mass": masses, "measured": measured,
                 "poured_fraction": self.fraction, "rho": rho,
                 "load_torque": np.concatenate([r[2] for r in results])}

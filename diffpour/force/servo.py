@@ -4,11 +4,11 @@ The simulator drives each joint with a position servo that adds the arm's own gr
 tau = clip(g(q) + Kp (u - q) - Kv qd, +-limit), and records tau through a first-order
 low-pass (``diffpour/sim/assets/iiwa7.xml``, ``PouringEnvConfig``). The target u jumps at
 every control period (or ramps over it with ``interpolate_targets``), so inside a period the
-arm runs through a fast transient and the recorded instants see it: on a default recording
-the joint acceleration there is ~1-2 rad/s^2 RMS while 10 Hz finite differences of q give
-~0.4, and the joint speed ~0.01-0.06 rad/s where the differences give ~0.15. Inverse dynamics
-on finite differences cannot remove that torque (``bench_force_payload.py`` prints what is
-left).
+arm runs through a fast transient and the recorded instants see it. Inverse dynamics on 10 Hz
+finite differences of q cannot remove that torque: on one arm sweeping slowly with 0.3 kg at
+its TCP and held targets, it leaves the same ~7 / 9 Nm RMS on A1 / A2 as the gravity residual,
+where this replay leaves ~0.2 (the arm of ``tests/force_helpers.py``; the load torque test
+of ``tests/test_force_progress.py`` checks it).
 
 Instead each control period is replayed with the model: starting from the recorded q, the
 recorded torque and the joint speed the previous period ended with (the arm rests at the
@@ -58,15 +58,6 @@ class ServoRecording:
                              f"{self.lowpass_hz}")
         if self.iterations < 1:
             raise ValueError(f"servo iterations must be >= 1, found {self.iterations}")
-
-
-@dataclass
-class ServoEstimate:
-    """Per recorded step: the load torque over the period that ended there (NaN at the first
-    step, which ends none) and the joint speed at that step."""
-
-    load_torque: np.ndarray  # (T, 7) [Nm]
-    joint_speed: np.ndarray  # (T, 7) [rad/s]
 
 
 class ServoReplay:
@@ -210,17 +201,13 @@ class ServoReplay:
         self._setpoint = target
         return -self._external - weight
 
-    @property
-    def speed(self) -> np.ndarray:
-        """The joint speed at the last recorded step [rad/s]."""
-        return self._speed.copy()
-
     def estimate(self, q: np.ndarray, torque: np.ndarray, targets: np.ndarray,
-                 gripper: np.ndarray | None = None) -> ServoEstimate:
-        """Load torque and joint speed per step of one episode: joint positions q (T, 7),
-        recorded torque (T, 7), the joint targets sent at each step (T, 7; the action that
-        followed the step) and the gripper command (T,) (default open); no payload is
-        carried (:class:`diffpour.force.progress.ProgressTracker` carries its estimate)."""
+                 gripper: np.ndarray | None = None) -> np.ndarray:
+        """Load torque (T, 7) per step of one episode, over the period that ended there (NaN
+        at the first step, which ends none): joint positions q (T, 7), recorded torque
+        (T, 7), the joint targets sent at each step (T, 7; the action that followed the step)
+        and the gripper command (T,) (default open); no payload is carried
+        (:class:`diffpour.force.progress.ProgressTracker` carries its estimate)."""
         q = np.asarray(q, dtype=np.float64)
         torque = np.asarray(torque, dtype=np.float64)
         targets = np.asarray(targets, dtype=np.float64)
@@ -232,12 +219,10 @@ class ServoReplay:
         if grip.shape != (len(q),):
             raise ValueError(f"gripper must be ({len(q)},), found {grip.shape}")
         load = np.full(q.shape, np.nan)
-        speed = np.zeros(q.shape)
         self.reset(q[0], torque[0], grip[0])
         for t in range(1, len(q)):
             load[t] = self.update(q[t], torque[t], targets[t - 1], grip[t])
-            speed[t] = self._speed
-        return ServoEstimate(load, speed)
+        return load
 
 
 def _arm_vector(x, name: str) -> np.ndarray:

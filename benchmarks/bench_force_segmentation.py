@@ -4,7 +4,9 @@
 
 Uses the simulated dataset at --dataset (collected with the scripted expert when missing) and
 prints, per detector and event, the median and 90th-percentile |t_detected - t_true| over the
-episodes and how many events were found.
+episodes and how many events were found: the torque-peak detectors (joint 7, joint 6,
+multi-joint) and method progress (the poured fraction, conf/segment.yaml's progress block),
+against the targets (median <= 0.3 s, p90 <= 1.0 s for every event).
 """
 
 import argparse
@@ -21,6 +23,7 @@ from diffpour.force.evaluation import segmentation_errors
 from diffpour.force.segmentation import EVENT_NAMES, SegmentationConfig
 
 REPO = Path(__file__).resolve().parents[1]
+TARGET_MEDIAN_S, TARGET_P90_S = 0.3, 1.0
 
 
 def _fmt(value: float | None) -> str:
@@ -47,9 +50,10 @@ def main() -> None:
           f"pour={pour}")
     report = {"dataset": str(path), "n_episodes": rb.n_episodes, "methods": {}}
     variants = [(f"joint {j}", "joint", dataclasses.replace(cfg, joint=j)) for j in args.joints]
-    variants.append(("multi_joint", "multi_joint", cfg))
+    variants += [("multi_joint", "multi_joint", cfg), ("progress", "progress", cfg)]
+    progress = OmegaConf.to_container(conf.progress)
     for label, method, variant_cfg in variants:
-        errors = segmentation_errors(rb, variant_cfg, method, idle, pour)
+        errors = segmentation_errors(rb, variant_cfg, method, idle, pour, progress=progress)
         report["methods"][label] = {}
         print(f"\n{label}: event-time error [s] over {len(errors)} episodes")
         print(f"  {'event':14s} {'found':>7s} {'median':>8s} {'p90':>8s} {'max':>8s}")
@@ -63,8 +67,12 @@ def main() -> None:
                 "max_s": float(np.max(ok)) if len(ok) else None,
             }
             report["methods"][label][name] = stats
+            met = (len(ok) == len(col) and stats["median_s"] <= TARGET_MEDIAN_S
+                   and stats["p90_s"] <= TARGET_P90_S)
+            stats["meets_target"] = bool(met)
             print(f"  {name:14s} {stats['found']:>3d}/{len(col):<3d} "
-                  f"{_fmt(stats['median_s'])} {_fmt(stats['p90_s'])} {_fmt(stats['max_s'])}")
+                  f"{_fmt(stats['median_s'])} {_fmt(stats['p90_s'])} {_fmt(stats['max_s'])}"
+                  f"  {'target met' if met else ''}")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
 

@@ -3,7 +3,9 @@
 # writes <output_dir>/events/episode_XXXX.json, plots/episode_XXXX.png and events.json.
 dataset: ???
 output_dir: null  # null: the Hydra run directory
-method: joint  # joint (one joint's torque) | multi_joint (synchronized extrema)
+# progress (the poured fraction from the torques, timed by the pouring arm's starts from
+# rest; offline) | joint (one joint's torque peaks) | multi_joint (synchronized extrema)
+method: progress
 episodes: null  # list of episode indices; null: all
 plot: true
 
@@ -27,6 +29,12 @@ segmentation:
   sync_tolerance_s: 0.5
   min_joints: 2
   default_dt: 0.1  # step length when a dataset has no timestamps
+  # method progress: uses the progress block below
+  rest_speed: 0.01  # [rad/s] the pouring arm's fastest joint at rest
+  min_rest_s: 0.3  # a start from rest follows at least this long a rest
+  start_fraction: 0.1  # poured fraction at which the grains flow
+  end_fraction: 0.98  # of the final poured fraction: the source is empty
+  pour_lookback_s: 8.0  # the tilt starts at most this long before the flow
 
 # Held mass of both arms, poured fraction and rho from joint torques
 # (diffpour.force.progress.ProgressConfig; bench_force_payload.py scores it). The recording's

@@ -1,4 +1,5 @@
-"""Key-event segmentation from joint torques, single- and multi-joint, and its CLI."""
+"""Key-event segmentation from joint torques (single-joint, multi-joint and from the pour's
+progress), and its CLI."""
 
 import json
 import subprocess
@@ -10,8 +11,11 @@ import pytest
 from omegaconf import OmegaConf
 
 from diffpour.common.replay_buffer import ReplayBuffer
+from diffpour.force import segment_progress
 from diffpour.force.ground_truth import event_time_errors, ground_truth_events, resolve_phase_ids
+from diffpour.force.progress import PourProgress
 from diffpour.force.segment_dataset import run_segmentation
+from diffpour.force.segment_progress import events_from_progress, motion_starts
 from diffpour.force.segmentation import (
     EVENT_NAMES,
     SegmentationConfig,
@@ -171,6 +175,7 @@ def test_cli_writes_events_and_plots(tmp_path):
     cfg = OmegaConf.load(REPO / "conf" / "segment.yaml")
     cfg.dataset = str(dataset)
     cfg.ground_truth = {"idle_phases": ["idle"], "pour_phases": ["pour"]}
+    cfg.method = "joint"
     cfg.segmentation.timing = "peak"  # the test episodes' events sit at their extrema
     summary = run_segmentation(cfg, tmp_path / "out")
     assert len(summary["episodes"]) == 3
@@ -208,3 +213,67 @@ def test_cli_entry_point_runs_through_hydra(tmp_path):
          f"dataset={tmp_path / 'missing.zarr'}", f"output_dir={out}"],
         cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "missing.zarr does not exist" in bad.stderr
+
+
+def rests_and_moves(t, moves):
+    """Left-arm joint positions (T, 7): at rest except during each (start, stop) [s]."""
+    q = np.zeros((len(t), 7))
+    for start, stop in moves:
+        q += np.clip((t - start) / (stop - start), 0, 1)[:, None] * 0.3
+    return q
+
+
+# reach (onset), approach, tilt (pour start), upright (pour end), as the scripted expert does
+MOVES = [(3.0, 6.0), (7.0, 9.0), (10.0, 13.0), (17.0, 20.0)]
+
+
+def poured_fraction(t, flow=11.5, empty=15.0):
+    return np.clip((t - flow) / (empty - flow), 0, 1)
+
+
+def test_progress_events_from_the_fraction_and_the_arms_rests():
+    t = np.arange(0.0, 24.0, DT)
+    q = rests_and_moves(t, MOVES)
+    cfg = SegmentationConfig()
+    starts = motion_starts(q, t, cfg.rest_speed, 3)
+    np.testing.assert_allclose(t[starts], [3.0, 7.0, 10.0, 17.0], atol=1e-9)
+    events = events_from_progress(q, poured_fraction(t), t, cfg)
+    np.testing.assert_allclose(t[events], [3.0, 10.0, 17.0], atol=1e-9)
+    # no flow: the pour's events are missing, not invented
+    assert events_from_progress(q, np.zeros(len(t)), t, cfg).tolist()[1:] == [-1, -1]
+    # a pour that never ends in a rest and a start from it: no pour end
+    still_pouring = rests_and_moves(t, MOVES[:3])
+    assert events_from_progress(still_pouring, poured_fraction(t), t, cfg)[2] == -1
+
+
+def test_the_config_switch_picks_the_progress_detector(tmp_path, monkeypatch):
+    dataset = tmp_path / "demo.zarr"
+    rb = ReplayBuffer.create(dataset)
+    t = np.arange(0.0, 24.0, DT)
+    episode, _ = pouring_episode(np.random.default_rng(0), length=24.0)
+    episode["robot_state"][:, :7] = rests_and_moves(t, MOVES)
+    rb.add_episode(episode)
+    rb.attrs["phase_names"] = ["idle", "transport", "pour", "return"]
+    seen = {}
+
+    def fake_progress(episode, cfg=None, model=None):  # the tracker, tested on its own
+        seen["cfg"] = cfg
+        n = len(episode["joint_torque"])
+        return PourProgress(np.zeros((n, 2)), np.zeros((n, 2), bool), poured_fraction(t),
+                            np.full(n, np.nan), np.zeros((n, 14)), 0.2, None)
+
+    monkeypatch.setattr(segment_progress, "pour_progress", fake_progress)
+    cfg = OmegaConf.load(REPO / "conf" / "segment.yaml")
+    assert cfg.method == "progress"  # the default
+    cfg.dataset, cfg.plot = str(dataset), True
+    cfg.ground_truth = {"idle_phases": ["idle"], "pour_phases": ["pour"]}
+    summary = run_segmentation(cfg, tmp_path / "out")
+    times = [summary["episodes"][0]["events"][n]["time"] for n in EVENT_NAMES]
+    np.testing.assert_allclose(times, [3.0, 10.0, 17.0], atol=1e-6)
+    assert seen["cfg"].control_hz == cfg.progress.control_hz  # the config's progress block
+    assert (tmp_path / "out" / "plots" / "episode_0000.png").exists()
+    cfg.method = "torque"
+    with pytest.raises(ValueError, match="segment config 'method' must be one of"):
+        run_segmentation(cfg, tmp_path / "out")
+    with pytest.raises(ValueError, match="'end_fraction' must be in"):
+        SegmentationConfig(end_fraction=0.0)

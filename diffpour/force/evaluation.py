@@ -9,7 +9,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +26,7 @@ from diffpour.force.ground_truth import (
 )
 from diffpour.force.payload import estimate_held_mass
 from diffpour.force.progress import ProgressConfig, pour_progress
-from diffpour.force.segmentation import SegmentationConfig, segment_episode
+from diffpour.force.segmentation import SegmentationConfig, episode_keys, segment_episode
 from diffpour.force.wrench import (
     mass_from_wrench,
     mass_increment_indices,
@@ -47,15 +47,20 @@ def truth_events_of(replay_buffer, episode: dict, idle_phases: Sequence, pour_ph
 
 def segmentation_errors(replay_buffer, cfg: SegmentationConfig, method: str,
                         idle_phases: Sequence, pour_phases: Sequence,
-                        episodes: Sequence[int] | None = None) -> np.ndarray:
-    """|t_detected - t_true| (E, 3) [s] per episode and event; NaN where one is missing."""
+                        episodes: Sequence[int] | None = None,
+                        progress: Mapping | None = None) -> np.ndarray:
+    """|t_detected - t_true| (E, 3) [s] per episode and event; NaN where one is missing.
+
+    ``progress``: conf/segment.yaml's ``progress`` block, for method progress (completed by
+    what the dataset records, :func:`progress_config_for`)."""
     if "phase" not in replay_buffer:
         raise ValueError("segmentation_errors needs ground-truth 'data/phase' in the dataset")
     chosen = range(replay_buffer.n_episodes) if episodes is None else episodes
+    tracker = progress_config_for(replay_buffer, progress) if method == "progress" else None
     errors = []
     for i in chosen:
-        episode = replay_buffer.get_episode(i, keys=["joint_torque", "timestamp", "phase"])
-        seg = segment_episode(episode, cfg, method, i)
+        episode = replay_buffer.get_episode(i, keys=episode_keys(method) + ["phase"])
+        seg = segment_episode(episode, cfg, method, i, tracker)
         errors.append(event_time_errors(seg.events,
                                         truth_events_of(replay_buffer, episode, idle_phases,
                                                         pour_phases)))

@@ -51,10 +51,15 @@ def plot_key_events(segmentation: EpisodeSegmentation, joint_torque: np.ndarray,
         _shade_phases(ax, t, np.asarray(phase))
     ax.plot(t, raw, color="0.6", lw=0.8, label="raw")
     signal = segmentation.signal
-    if signal.ndim == 1:
+    if segmentation.method == "progress":  # the poured fraction, on its own axis
+        twin = ax.twinx()
+        twin.plot(t, signal, color="tab:green", lw=1.5)
+        twin.set_ylabel("poured fraction (torque estimate)", color="tab:green")
+        twin.set_ylim(-0.05, 1.05)
+    elif signal.ndim == 1:
         ax.plot(t, signal, color="tab:blue", lw=1.5, label="smoothed")
     found = segmentation.events.indices[segmentation.events.indices >= 0]
-    ax.plot(t[found], raw[found], "kv", ms=8, label="detected peaks")
+    ax.plot(t[found], raw[found], "kv", ms=8, label="detected events")
     _mark_events(ax, segmentation.events, "-")
     if truth is not None:
         _mark_events(ax, truth, "--", "true ")

@@ -1,6 +1,6 @@
 """Command line: key events of every demonstration of a dataset.
 
-    python -m diffpour.force.segment_dataset dataset=data/sim_pouring.zarr [method=multi_joint]
+    python -m diffpour.force.segment_dataset dataset=data/sim_pouring.zarr [method=joint]
 
 Writes, under the output directory, ``events/episode_XXXX.json`` (events, phases and, where
 the dataset has ``data/phase``, the ground truth and the event-time errors),
@@ -23,13 +23,20 @@ from tqdm import tqdm  # noqa: E402
 
 from diffpour.common.atomic_write import atomic_write_json  # noqa: E402
 from diffpour.common.replay_buffer import ReplayBuffer  # noqa: E402
+from diffpour.force.evaluation import progress_config_for  # noqa: E402
 from diffpour.force.ground_truth import (  # noqa: E402
     event_time_errors,
     ground_truth_events,
     resolve_phase_ids,
 )
 from diffpour.force.plots import plot_key_events  # noqa: E402
-from diffpour.force.segmentation import SegmentationConfig, config_dict, segment_episode  # noqa: E402
+from diffpour.force.segmentation import (  # noqa: E402
+    SegmentationConfig,
+    check_method,
+    config_dict,
+    episode_keys,
+    segment_episode,
+)
 
 
 def error_summary(errors: np.ndarray, names) -> dict:
@@ -69,12 +76,15 @@ def run_segmentation(cfg: DictConfig | dict, output_dir: str | Path) -> dict:
     if has_truth:
         idle = resolve_phase_ids(list(truth_cfg.get("idle_phases", [])), phase_names)
         pour = resolve_phase_ids(list(truth_cfg.get("pour_phases", [])), phase_names)
-    keys = [k for k in ("joint_torque", "timestamp", "phase") if k in rb]
+    method = check_method(str(cfg.method))
+    tracker = (progress_config_for(rb, OmegaConf.to_container(cfg.progress))
+               if method == "progress" else None)
+    keys = [k for k in episode_keys(method) + ["phase"] if k in rb]
     out = Path(output_dir)
     records, errors = [], []
     for i in tqdm(episodes, desc="segment", unit="episode"):
         episode = rb.get_episode(i, keys=keys)
-        seg = segment_episode(episode, seg_cfg, str(cfg.method), i)
+        seg = segment_episode(episode, seg_cfg, method, i, tracker)
         record = seg.to_dict()
         truth = None
         if has_truth:

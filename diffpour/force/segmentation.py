@@ -12,6 +12,9 @@ joints reach extrema at the same instants. Both detectors are here:
   own range, are grouped when they fall within ``sync_tolerance_s`` of each other; a group
   counts when at least ``min_joints`` joints take part, and the groups with the largest summed
   prominence are the events.
+- method ``progress`` (:mod:`diffpour.force.segment_progress`): the poured fraction that
+  :mod:`diffpour.force.progress` estimates from the torques, timed by the pouring arm's
+  starts from rest.
 
 The phases between events are returned as labels (0 before the first event, ...). Events a
 detector cannot find are reported as index -1 / time NaN, never invented.
@@ -30,7 +33,8 @@ from diffpour.common.schema import N_ARM_JOINTS, arm_joint_slice, joint_column
 
 EVENT_NAMES = ("motion_onset", "pour_start", "pour_end")
 PHASE_NAMES = ("before_motion", "transport", "pouring", "after_pour")
-METHODS = ("joint", "multi_joint")
+# progress: diffpour.force.segment_progress (the poured fraction and the arm's rests)
+METHODS = ("joint", "multi_joint", "progress")
 
 
 @dataclass
@@ -53,6 +57,12 @@ class SegmentationConfig:
     sync_tolerance_s: float = 0.5  # multi-joint: extrema this close count as simultaneous
     min_joints: int = 2  # multi-joint: joints that must share an extremum
     default_dt: float = 0.1  # step length when an episode has no timestamps [s]
+    # method progress (diffpour.force.segment_progress)
+    rest_speed: float = 0.01  # [rad/s] the pouring arm's fastest joint at rest
+    min_rest_s: float = 0.3  # a start from rest follows at least this long a rest
+    start_fraction: float = 0.1  # poured fraction at which the grains flow
+    end_fraction: float = 0.98  # of the final poured fraction: the source is empty
+    pour_lookback_s: float = 8.0  # the tilt starts at most this long before the flow
 
     def __post_init__(self) -> None:
         self.joints = tuple(int(j) for j in self.joints)
@@ -73,7 +83,7 @@ class SegmentationConfig:
                     f"found {getattr(self, name)!r}"
                 )
         for name in ("smoothing_window_s", "min_distance_s", "sync_tolerance_s",
-                     "min_prominence"):
+                     "min_prominence", "rest_speed", "min_rest_s", "pour_lookback_s"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"segmentation config {name!r} must be >= 0, "
                                  f"found {getattr(self, name)!r}")
@@ -83,6 +93,10 @@ class SegmentationConfig:
         if not 0 <= self.prominence < 1:
             raise ValueError(f"segmentation config 'prominence' is a fraction of the signal "
                              f"range in [0, 1), found {self.prominence!r}")
+        for name in ("start_fraction", "end_fraction"):
+            if not 0 < float(getattr(self, name)) <= 1:
+                raise ValueError(f"segmentation config {name!r} must be in (0, 1], "
+                                 f"found {getattr(self, name)!r}")
         if self.n_events < 1 or self.min_joints < 1:
             raise ValueError("segmentation config 'n_events' and 'min_joints' must be >= 1, "
                              f"found {self.n_events!r} and {self.min_joints!r}")
@@ -137,7 +151,8 @@ class EpisodeSegmentation:
     events: KeyEvents
     phase_labels: np.ndarray  # int (T,): 0 before the first event, k after the k-th
     timestamps: np.ndarray  # float (T,)
-    signal: np.ndarray  # smoothed torque the detector saw, (T,) or (T, J)
+    signal: np.ndarray  # what the detector saw: smoothed torque (T,) or (T, J); progress:
+    # the poured fraction (T,)
 
     def to_dict(self) -> dict:
         phases = []
@@ -390,14 +405,27 @@ def phase_labels_from_events(indices: np.ndarray, n_steps: int) -> np.ndarray:
     return labels
 
 
+def check_method(method: str) -> str:
+    if method not in METHODS:
+        raise ValueError(f"segment config 'method' must be one of {METHODS}, found {method!r}")
+    return method
+
+
+def episode_keys(method: str) -> list[str]:
+    """The episode keys a method reads (``timestamp`` where the dataset has it)."""
+    extra = ["robot_state", "action"] if check_method(method) == "progress" else []
+    return ["joint_torque", "timestamp"] + extra
+
+
 def segment_episode(
     episode: Mapping[str, np.ndarray], cfg: SegmentationConfig | None = None,
-    method: str = "joint", episode_index: int = 0,
+    method: str = "joint", episode_index: int = 0, progress=None,
 ) -> EpisodeSegmentation:
-    """Segment one episode (a dict with ``joint_torque`` (T, 14), optional ``timestamp``)."""
+    """Segment one episode (a dict with ``joint_torque`` (T, 14), optional ``timestamp``;
+    method progress also needs ``robot_state`` and ``action``, and ``progress``, the tracker's
+    ProgressConfig, default its defaults)."""
     cfg = cfg or SegmentationConfig()
-    if method not in METHODS:
-        raise ValueError(f"segmentation method must be one of {METHODS}, found {method!r}")
+    check_method(method)
     if "joint_torque" not in episode:
         raise ValueError(f"episode {episode_index} has no 'joint_torque'; "
                          f"found keys {sorted(episode)}")
@@ -411,6 +439,8 @@ def segment_episode(
         column = torque[:, joint_column(cfg.arm, cfg.joint)]
         events = detect_key_events(column, t, cfg)
         signal = smooth_signal(column, dt, cfg.smoothing, cfg.smoothing_window_s)
+    elif method == "progress":
+        events, signal = _progress_key_events(episode, t, cfg, progress)
     else:
         arm_torque = torque[:, arm_joint_slice(cfg.arm)]
         columns = [j - 1 for j in cfg.joints]
@@ -420,12 +450,25 @@ def segment_episode(
     return EpisodeSegmentation(episode_index, method, events, labels, t, signal)
 
 
+def _progress_key_events(episode, t: np.ndarray, cfg: SegmentationConfig,
+                         progress) -> tuple[KeyEvents, np.ndarray]:
+    """The events and the poured fraction (the signal this detector sees)."""
+    # imported here: segment_progress builds on this module
+    from diffpour.force.segment_progress import progress_events
+
+    indices, fraction = progress_events({**episode, "timestamp": t}, cfg, progress)
+    times = np.where(indices >= 0, t[np.clip(indices, 0, None)], np.nan)
+    return KeyEvents(EVENT_NAMES, indices, times, np.full(3, np.nan)), fraction
+
+
 def segment_replay_buffer(replay_buffer, cfg: SegmentationConfig | None = None,
-                          method: str = "joint", episodes: Sequence[int] | None = None):
-    """Segment the chosen episodes (default all) of a ReplayBuffer."""
-    keys = ["joint_torque"] + (["timestamp"] if "timestamp" in replay_buffer else [])
+                          method: str = "joint", episodes: Sequence[int] | None = None,
+                          progress=None):
+    """Segment the chosen episodes (default all) of a ReplayBuffer; ``progress``: the
+    tracker's ProgressConfig for method progress."""
+    keys = [k for k in episode_keys(method) if k in replay_buffer]
     chosen = range(replay_buffer.n_episodes) if episodes is None else episodes
-    return [segment_episode(replay_buffer.get_episode(i, keys=keys), cfg, method, i)
+    return [segment_episode(replay_buffer.get_episode(i, keys=keys), cfg, method, i, progress)
             for i in chosen]
 
 

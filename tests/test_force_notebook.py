@@ -78,14 +78,15 @@ def test_notebook_runs_and_draws_its_figures(demo_dataset, tmp_path, monkeypatch
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
     images = [o for o in outputs if "image/png" in o.get("data", {})]
-    # Fig 5.1, Fig 5.2, rho, raw vs residual, held mass
-    assert len(images) >= 5
+    # Fig 5.1, Fig 5.2, the progress detector, rho, raw vs residual, held mass
+    assert len(images) >= 6
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
     assert f"dataset {dataset} (existing)" in text
     assert "mean relative error 21.9 %" in text  # Table 5.1
     assert "pour_start" in text and "grasp at step" in text
     if made_by == "sim":  # ground truth: errors against the true events and masses
         assert "errors joint 7 [s]" in text and text.count("| Step |") == 2
+        assert "errors progress [s]" in text
 
 
 def simulated(demo_dataset):
@@ -151,6 +152,11 @@ def test_segmentation_and_payload_scores_on_a_simulated_demonstration(demo_datas
     duration = float(np.ptp(rb.get_episode(0, keys=["timestamp"])["timestamp"]))
     assert errors.shape == (1, 3) and np.all(np.isfinite(errors))
     assert np.all(errors < duration)
+    # The progress detector (the default) is meant for labels: every event within a second
+    # (on 4 smoke demonstrations, seeds 1000-1001 held and interpolated targets, <= 0.1 s).
+    progress = segmentation_errors(rb, cfg, "progress", IDLE, POUR,
+                                   progress=OmegaConf.to_container(CONF.progress))
+    assert progress.shape == (1, 3) and np.all(progress < 1.0)
     score = payload_errors(rb, 0, IDLE, POUR, mode="point", velocity_compensation=True)
     assert score is not None and score.n_steps > 10 and np.isfinite(score.held_mass_error)
     # Through the Jacobian the joint torques see the load better than the wrench |F| / g:

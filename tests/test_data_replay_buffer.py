@@ -4,7 +4,9 @@ import json
 
 import numpy as np
 import pytest
+import zarr
 
+from diffpour.common.codecs import blosc_codec
 from diffpour.common.replay_buffer import ReplayBuffer
 
 
@@ -158,3 +160,43 @@ def test_zarr_format_3_store_opens_appends_and_copies(tmp_path):
     mem = ReplayBuffer.copy_from_path(path, progress=False)
     np.testing.assert_array_equal(mem.episode_ends, [2, 6, 9])
     np.testing.assert_array_equal(mem["robot_state"][6:], np.ones((3, 2)))
+
+
+@pytest.mark.parametrize("codec", ["default", None, "blosc"])
+def test_one_step_chunks_hold_the_bytes_zarr_writes(tmp_path, codec):
+    # add_episode stores one-step chunks itself (zarr's per-chunk write is slow): each
+    # chunk must hold what zarr's own write of the same array stores.
+    rng = np.random.default_rng(5)
+    episodes = [_episode(rng, n) for n in (4, 3)]
+    compressors = {} if codec == "default" else {"camera_0": codec and blosc_codec()}
+    compressors["robot_state"] = blosc_codec()
+    rb = ReplayBuffer.create(tmp_path / "ours.zarr")
+    for ep in episodes:
+        # robot_state chunked one step per chunk too: a float array takes the same path
+        rb.add_episode(ep, chunks={"robot_state": (1, 16)}, compressors=compressors)
+    for name in ("camera_0", "robot_state"):
+        ours = zarr.open_array(tmp_path / "ours.zarr" / "data" / name, mode="r")
+        values = np.concatenate([ep[name] for ep in episodes])
+        reference = zarr.create_array(
+            tmp_path / "zarr_itself.zarr" / name,
+            shape=values.shape,
+            dtype=values.dtype,
+            chunks=ours.chunks,
+            compressors=ours.compressors or None,
+            zarr_format=2,
+        )
+        reference[:] = values
+        folder = tmp_path / "ours.zarr" / "data" / name
+        chunk_files = sorted(p.name for p in folder.iterdir() if not p.name.startswith("."))
+        assert len(chunk_files) == len(values)
+        for file in chunk_files:
+            expected = (tmp_path / "zarr_itself.zarr" / name / file).read_bytes()
+            assert (folder / file).read_bytes() == expected, file
+    reopened = ReplayBuffer.open(tmp_path / "ours.zarr")
+    np.testing.assert_array_equal(
+        reopened["robot_state"][:], np.concatenate([ep["robot_state"] for ep in episodes])
+    )
+    if codec is None:  # stored raw: the frames come back exactly
+        np.testing.assert_array_equal(
+            reopened["camera_0"][:], np.concatenate([ep["camera_0"] for ep in episodes])
+        )

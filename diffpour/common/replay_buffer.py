@@ -21,12 +21,17 @@ from __future__ import annotations
 import os
 import zipfile
 from collections.abc import Iterable, Mapping, MutableMapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zarr
+from numcodecs.compat import ensure_bytes
 from tqdm import tqdm
+from zarr.core.buffer import default_buffer_prototype
+from zarr.core.common import concurrent_map
+from zarr.core.sync import sync
 from zarr.storage import LocalStore, MemoryStore, ZipStore
 
 from diffpour.common.codecs import (
@@ -41,6 +46,47 @@ from diffpour.common.codecs import (
 
 _UNSET = object()
 _EPISODE_ENDS_CHUNK = 4096
+_ENCODE_THREADS = 2  # chunks encoding at once in add_episode (the codecs release the GIL)
+_ENCODE_BATCH = 64  # chunks encoded before they are stored, which bounds the memory held
+
+
+def _one_step_chunks(array: zarr.Array) -> bool:
+    """A plain zarr-2 array chunked one step per chunk (camera frames, by default)."""
+    md = array.metadata
+    return (
+        md.zarr_format == 2
+        and array.ndim >= 2
+        and array.chunks[0] == 1
+        and tuple(array.chunks[1:]) == tuple(array.shape[1:])
+        and not md.filters
+        and md.order == "C"
+    )
+
+
+def _write_steps(array: zarr.Array, start: int, values: np.ndarray) -> None:
+    """Write ``values`` into the one-step chunks of ``array`` from step ``start`` on.
+
+    zarr's own write spends ~1.5 ms a chunk outside the codec (its async pipeline per chunk
+    and a comparison with the fill value), four times a 240x320 frame's JPEG encode. Here the
+    codec runs in a few threads and the chunks are stored concurrently, as the bytes zarr's
+    zarr-2 codec pipeline would write (native byte order, C order, then the compressor).
+    """
+    md = array.metadata
+    tail = (0,) * (array.ndim - 1)
+    prototype = default_buffer_prototype()
+    limit = zarr.config.get("async.concurrency")
+
+    def encode(step: int):
+        chunk = np.ascontiguousarray(values[step : step + 1], dtype=array.dtype)
+        data = chunk if md.compressor is None else md.compressor.encode(chunk)
+        return prototype.buffer.from_bytes(ensure_bytes(data))
+
+    with ThreadPoolExecutor(_ENCODE_THREADS) as pool:
+        for first in range(0, len(values), _ENCODE_BATCH):
+            steps = range(first, min(first + _ENCODE_BATCH, len(values)))
+            paths = [array.store_path / md.encode_chunk_key((start + i, *tail)) for i in steps]
+            items = list(zip(paths, pool.map(encode, steps), strict=True))
+            sync(concurrent_map(items, lambda path, chunk: path.set(chunk), limit))
 
 
 class _FrameChunkReader:
@@ -61,18 +107,6 @@ class _FrameChunkReader:
         self.frame_shape = tuple(array.shape[1:])
         self.dtype = array.dtype
         self.fill = md.fill_value if md.fill_value is not None else 0
-
-    @staticmethod
-    def supports(array: zarr.Array) -> bool:
-        md = array.metadata
-        return (
-            md.zarr_format == 2
-            and array.ndim >= 2
-            and array.chunks[0] == 1
-            and tuple(array.chunks[1:]) == tuple(array.shape[1:])
-            and not md.filters
-            and md.order == "C"
-        )
 
     def read(self, steps: range) -> np.ndarray:
         out = np.empty((len(steps), *self.frame_shape), dtype=self.dtype)
@@ -364,7 +398,7 @@ class ReplayBuffer:
         self._frame_readers = {}
         if self._chunk_dict is not None:
             for name, arr in self._arrays.items():
-                if _FrameChunkReader.supports(arr):
+                if _one_step_chunks(arr):
                     self._frame_readers[name] = _FrameChunkReader(arr, self._chunk_dict)
         n_steps = self.n_steps
         short = {k: a.shape[0] for k, a in self._arrays.items() if a.shape[0] < n_steps}
@@ -526,7 +560,10 @@ class ReplayBuffer:
             arr = self._arrays[name]
             # Also trims rows an interrupted append left past the commit point.
             arr.resize((stop, *arr.shape[1:]))
-            arr[start:stop] = value
+            if _one_step_chunks(arr):
+                _write_steps(arr, start, value)
+            else:
+                arr[start:stop] = value
         n = self.n_episodes
         self._ends_array.resize((n + 1,))
         self._ends_array[n] = stop  # commit

@@ -1,13 +1,21 @@
 """Turn one rosbag2 recording into one kuka_pouring episode (arrays on the target clock)."""
 
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from diffpour.common import schema
+from diffpour.real_world.bags.cdr import CdrError
 from diffpour.real_world.bags.conversion_spec import ConversionSpec, GripperSpec, JointTopics
-from diffpour.real_world.bags.image_decode import IMAGE_MSGTYPES, decode_image
+from diffpour.real_world.bags.image_decode import (
+    IMAGE_MSGTYPES,
+    ImageDecodeError,
+    decode_image,
+    parse_image_message,
+)
 from diffpour.real_world.bags.joint_signals import (
     COMMANDED_POSITION,
     EXTERNAL_TORQUE,
@@ -28,6 +36,7 @@ from diffpour.real_world.bags.sync import nearest_indices, previous_indices, tar
 
 GRIPPER_TYPES = (FLOAT64, JOINT_STATE)
 COMMANDED_TYPES = tuple(COMMANDED_POSITION)
+DECODE_THREADS = 2  # frames decoding at once, beside the thread reading the bag
 
 
 @dataclass
@@ -119,7 +128,8 @@ def read_episode(bag: Path, spec: ConversionSpec) -> Episode:
         data = _lowdim_fields(bag, spec, samples, ticks, use_commanded)
         data.update(_camera_frames(bag_file, spec, samples, ticks))
     for key, values in data.items():
-        if not np.all(np.isfinite(values)):
+        # Only float fields can hold NaN or Inf (the uint8 frames are skipped, not scanned).
+        if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
             raise BagContentError(f"non-finite values (NaN or Inf) in {key}")
     action_source = "commanded" if use_commanded else "next_measured"
     return Episode(data=data, action_source=action_source, start_time_ns=int(ticks[0]))
@@ -206,28 +216,59 @@ def _gripper_values(
 def _camera_frames(
     bag_file: BagFile, spec: ConversionSpec, samples: dict[str, TopicSamples], ticks: np.ndarray
 ) -> dict[str, np.ndarray]:
-    """Decode only the frames nearest to the ticks, in one more pass over the image topics."""
+    """Decode only the frames nearest to the ticks, in one more read of the image topics."""
     height, width = spec.image_size
     frames = {key: np.zeros((len(ticks), height, width, 3), np.uint8) for key in spec.cameras}
-    filled = {key: np.zeros(len(ticks), bool) for key in spec.cameras}
-    # (topic, message key) → every (camera, tick) that shows this frame
-    wanted: dict[tuple[str, tuple[int, int]], list[tuple[str, int]]] = {}
-    for key, topic in spec.cameras.items():
-        rows = nearest_indices(samples[topic].stamps, ticks, spec.max_gap_s, topic)
-        for tick, row in enumerate(rows):
-            wanted.setdefault((topic, samples[topic].keys[row]), []).append((key, tick))
-    for topic, msgtype, message_key, msg in bag_file.iter_messages(set(spec.cameras.values())):
-        targets = wanted.get((topic, message_key))
-        if not targets:
-            continue
-        image = decode_image(msg, msgtype, (height, width))
-        for key, tick in targets:
-            frames[key][tick] = image
-            filled[key][tick] = True
-    for key, done in filled.items():
-        if not done.all():
+    wanted = _wanted_frames(spec, samples, ticks)
+    keys = {topic: set(targets) for topic, targets in wanted.items()}
+    # cv2 releases the GIL while it decodes, so frames decode while the bag is read on.
+    with ThreadPoolExecutor(DECODE_THREADS) as pool:
+        pending: deque[Future] = deque()
+        for topic, msgtype, message_key, raw in bag_file.iter_images(keys):
+            targets = wanted[topic].pop(message_key, None)
+            if targets is None:
+                continue  # the same message recorded twice
+            job = pool.submit(_decode_frame, topic, msgtype, raw, spec.image_size, frames, targets)
+            pending.append(job)
+            if len(pending) > 2 * DECODE_THREADS:  # bounds the messages held in memory
+                pending.popleft().result()
+            if not any(wanted.values()):
+                break  # the rest of the bag holds no wanted frame
+        for job in pending:
+            job.result()
+    for topic, left in wanted.items():
+        if left:
             raise BagContentError(
-                f"{spec.cameras[key]}: {int((~done).sum())} selected frames were not found "
-                "when the bag was read again"
+                f"{topic}: {len(left)} selected frames were not found when the bag was read again"
             )
     return frames
+
+
+def _wanted_frames(
+    spec: ConversionSpec, samples: dict[str, TopicSamples], ticks: np.ndarray
+) -> dict[str, dict[tuple[int, int], list[tuple[str, int]]]]:
+    """Image topic → message key → every (camera, tick) that shows this frame."""
+    wanted: dict[str, dict[tuple[int, int], list[tuple[str, int]]]] = {}
+    for key, topic in spec.cameras.items():
+        rows = nearest_indices(samples[topic].stamps, ticks, spec.max_gap_s, topic)
+        by_key = wanted.setdefault(topic, {})
+        for tick, row in enumerate(rows):
+            by_key.setdefault(samples[topic].keys[row], []).append((key, tick))
+    return wanted
+
+
+def _decode_frame(
+    topic: str,
+    msgtype: str,
+    raw: bytes,
+    size: tuple[int, int],
+    frames: dict[str, np.ndarray],
+    targets: list[tuple[str, int]],
+) -> None:
+    """Decode one serialized image once, into every (camera, tick) of ``targets``."""
+    try:
+        image = decode_image(parse_image_message(raw, msgtype), msgtype, size)
+    except (CdrError, ImageDecodeError) as err:
+        raise BagContentError(f"{topic}: {err}") from None
+    for key, tick in targets:
+        frames[key][tick] = image

@@ -5,13 +5,15 @@ Reads both storage formats (sqlite3 ``.db3`` and ``.mcap``), as bag folders with
 """
 
 import hashlib
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
 from rosbags.highlevel import AnyReader
 
+from diffpour.real_world.bags.cdr import CdrError, header_stamp
 from diffpour.real_world.bags.conversion_spec import BagConfigError
 from diffpour.real_world.bags.image_decode import IMAGE_MSGTYPES
 from diffpour.real_world.bags.ros_types import LBR_STATE, LBR_STATE_JOINT_FIELDS, typestore
@@ -114,16 +116,14 @@ class _TopicCollector:
         self.rows: dict[str, list[np.ndarray]] = {}
         self.names: tuple[str, ...] | None = None
 
-    def add(self, log_time: int, msg) -> None:
-        stamp = _header_stamp(msg)
+    def add(self, log_time: int, stamp: int, fields: dict[str, np.ndarray]) -> None:
         self.stamps.append(stamp if stamp else log_time)
         self.log_times.append(log_time)
-        for name, value in self._extract(msg).items():
+        for name, value in fields.items():
             self.rows.setdefault(name, []).append(value)
 
-    def _extract(self, msg) -> dict[str, np.ndarray]:
-        if self.msgtype in IMAGE_MSGTYPES:
-            return {}  # pixels are decoded later, only for the frames the clock needs
+    def extract(self, msg) -> dict[str, np.ndarray]:
+        """The fields of one deserialized message."""
         if self.msgtype == JOINT_STATE:
             names = tuple(msg.name)
             if self.names is None:
@@ -217,17 +217,45 @@ class BagFile:
             topic: _TopicCollector(self.path, topic, types[topic]) for topic in set(topics)
         }
         for connection, log_time, raw in self._reader.messages(connections=connections):
-            msg = self._reader.deserialize(raw, connection.msgtype)
-            collectors[connection.topic].add(log_time, msg)
+            collector = collectors[connection.topic]
+            if connection.msgtype in IMAGE_MSGTYPES:
+                # Pixels are decoded later, only for the frames the clock samples.
+                collector.add(log_time, _image_stamp(connection, raw), {})
+            else:
+                msg = self._reader.deserialize(raw, connection.msgtype)
+                collector.add(log_time, _header_stamp(msg), collector.extract(msg))
         return {topic: collector.finish() for topic, collector in collectors.items()}
 
-    def iter_messages(
-        self, topics: Iterable[str]
-    ) -> Iterator[tuple[str, str, tuple[int, int], object]]:
-        """Yield (topic, msgtype, key, message) with the same keys as ``read_topics``."""
-        for connection, log_time, raw in self._reader.messages(
-            connections=self._connections(topics)
-        ):
-            msg = self._reader.deserialize(raw, connection.msgtype)
-            stamp = _header_stamp(msg)
-            yield connection.topic, connection.msgtype, (log_time, stamp or log_time), msg
+    def iter_images(
+        self, wanted: Mapping[str, Collection[tuple[int, int]]]
+    ) -> Iterator[tuple[str, str, tuple[int, int], bytes]]:
+        """Yield (topic, msgtype, key, serialized message) of the image messages ``wanted``
+        names (topic → keys of ``read_topics``), in record order; the caller parses them."""
+        connections = self._connections(wanted)
+        if _sqlite_only(self.path):
+            # rosbag2's sqlite3 storage indexes messages by record time, so one query per
+            # wanted record time reads just those rows, not every frame of every camera.
+            # (rosbags' mcap reader walks its whole chunk list per query: scan mcap once.)
+            times = sorted({log_time for keys in wanted.values() for log_time, _ in keys})
+            messages = chain.from_iterable(
+                self._reader.messages(connections=connections, start=t, stop=t + 1) for t in times
+            )
+        else:
+            messages = self._reader.messages(connections=connections)
+        for connection, log_time, raw in messages:
+            key = (log_time, _image_stamp(connection, raw) or log_time)
+            if key in wanted[connection.topic]:
+                yield connection.topic, connection.msgtype, key, raw
+
+
+def _image_stamp(connection, raw: bytes) -> int:
+    try:
+        return header_stamp(raw, connection.msgtype)
+    except CdrError as err:
+        raise BagContentError(f"{connection.topic}: {err}") from None
+
+
+def _sqlite_only(bag: Path) -> bool:
+    """Whether every file of the bag is an (uncompressed) sqlite3 storage file."""
+    files = [bag] if bag.is_file() else [p for p in bag.iterdir() if p.name != "metadata.yaml"]
+    return bool(files) and all(p.suffix == ".db3" for p in files)

@@ -5,7 +5,9 @@
 # setting measured (reports/study_sim_low_dim_notes.md says why): absolute joint targets and
 # training-time noise on the joint state, hand poses and torque grasped the empty container
 # in 19 of 20 trials at 5,130 steps (20 of 20, 3 left grasps and 1 pour started at 7,524),
-# where relative targets without noise (row B) did in 6.
+# where relative targets without noise (row B) did in 6. On the current simulator's
+# demonstrations (row E): 20 right and 6 left grasps of 20 after 35.5 training minutes on 2
+# cores; 27 epochs (row F, 40.5 minutes) did no better.
 #
 #   python train.py +experiment=sim_low_dim
 #   python eval.py checkpoint=outputs/.../checkpoints/latest.ckpt

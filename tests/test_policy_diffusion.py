@@ -162,7 +162,9 @@ def test_bad_inputs_raise_value_errors_naming_key_and_shapes():
     # Camera bytes are accepted and read exactly like the same frames as floats in [0, 1].
     as_bytes = random_obs()
     as_bytes["camera_0"] = (as_bytes["camera_0"] * 255).to(torch.uint8)
-    as_floats = {**as_bytes, "camera_0": as_bytes["camera_0"].float() / 255}
+    # The floats as the normalizer makes them (x * (1 / 255)): x / 255 differs in the last
+    # bit for some bytes, which 100 denoising steps grew past 1e-5 on an AMD EPYC's kernels.
+    as_floats = {**as_bytes, "camera_0": as_bytes["camera_0"].float() * (1.0 / 255.0)}
     from_bytes = policy.predict_action(as_bytes, generator=torch.Generator().manual_seed(0))
     from_floats = policy.predict_action(as_floats, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(from_bytes["action"], from_floats["action"])

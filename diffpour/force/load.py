@@ -45,8 +45,9 @@ def load_torque(robot_state: np.ndarray, joint_torque: np.ndarray, arm: str,
     model = model or default_model()
     if method in ("gravity", "inverse"):
         # the dataset's residual torque (diffpour.force.gravity), of this arm
-        return residual_torque(robot_state, joint_torque, model, method,
-                               timestamps)[:, arm_joint_slice(arm)].astype(np.float64)
+        # float64 in, so a float32 recording is not rounded back to float32
+        return residual_torque(robot_state, np.asarray(joint_torque, dtype=np.float64), model,
+                               method, timestamps)[:, arm_joint_slice(arm)]
     state = np.asarray(robot_state, dtype=np.float64)
     torque = np.asarray(joint_torque, dtype=np.float64)
     if state.ndim != 2 or state.shape[1] != ROBOT_STATE_DIM or torque.shape != (

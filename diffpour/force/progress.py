@@ -37,7 +37,7 @@ from diffpour.common.schema import (
     gripper_column,
 )
 from diffpour.force.gravity import DualArmModel, default_model
-from diffpour.force.load import check_load_method, load_torque
+from diffpour.force.load import check_load_method
 from diffpour.force.payload import MODES, estimate_payload
 from diffpour.force.servo import ServoRecording, ServoReplay
 from diffpour.force.wrench import pouring_ratio
@@ -124,7 +124,7 @@ class _ArmMass:
     """One arm's held mass, step by step."""
 
     def __init__(self, arm: str, model: DualArmModel, cfg: ProgressConfig):
-        self.arm, self.cfg, self.model = arm, cfg, model
+        self.arm, self.cfg = arm, cfg
         self.arm_model = model.arms[arm]
         self.joints = arm_joint_slice(arm)
         self.servo = ServoReplay(self.arm_model, cfg.recording) if cfg.load == "servo" else None
@@ -141,7 +141,9 @@ class _ArmMass:
             self._load = self._gravity_load(state, torque)
 
     def _gravity_load(self, state, torque) -> np.ndarray:
-        return load_torque(state[None], torque[None], self.arm, "gravity", model=self.model)[0]
+        # load_torque's "gravity" for one step, but only this arm's model: this runs per step
+        return torque[self.joints] - self.arm_model.gravity_torque(
+            state[self.joints], state[gripper_column(self.arm)])
 
     def update(self, state: np.ndarray, torque: np.ndarray,
                previous_action: np.ndarray | None) -> tuple[float, bool, np.ndarray]:

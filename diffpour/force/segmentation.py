@@ -453,7 +453,7 @@ def segment_episode(
 def _progress_key_events(episode, t: np.ndarray, cfg: SegmentationConfig,
                          progress) -> tuple[KeyEvents, np.ndarray]:
     """The events and the poured fraction (the signal this detector sees)."""
-    # imported here: segment_progress builds on this module
+    # imported here: the tracker brings the MuJoCo model, which the torque detectors need not
     from diffpour.force.segment_progress import progress_events
 
     indices, fraction = progress_events({**episode, "timestamp": t}, cfg, progress)

@@ -7,6 +7,9 @@ seed_offset: 0
 n_workers: 2
 render_size: [240, 320]
 max_attempts: null     # seeds tried at most in one call (default 3 * missing + 10)
+# Perturbed (DART) demonstrations: null, or CommandPerturbation's fields
+# (diffpour/sim/perturbation.py), e.g. perturbation='{std: 0.03, time_constant: 0.5}'
+perturbation: null
 
 # PouringEnvConfig fields (diffpour/sim/pouring_env.py); add others with +env.<field>=...
 env:

@@ -200,3 +200,22 @@ def test_one_step_chunks_hold_the_bytes_zarr_writes(tmp_path, codec):
         np.testing.assert_array_equal(
             reopened["camera_0"][:], np.concatenate([ep["camera_0"] for ep in episodes])
         )
+
+
+def test_add_key_fills_every_committed_step_and_refuses_what_it_would_overwrite(tmp_path):
+    rng = np.random.default_rng(3)
+    path = tmp_path / "demo.zarr"
+    rb = ReplayBuffer.create(path)
+    for n in (4, 6):
+        rb.add_episode(_episode(rng, n))
+    rb.add_key("offset", np.zeros(16, dtype=np.float32))
+    reopened = ReplayBuffer.open(path, mode="a")
+    assert reopened["offset"].shape == (10, 16) and reopened["offset"].dtype == np.float32
+    assert np.all(reopened["offset"][:] == 0.0)
+    with pytest.raises(ValueError, match="'offset' is already in the store"):
+        reopened.add_key("offset", np.ones(16, dtype=np.float32))
+    # Later episodes carry the new key like the others.
+    reopened.add_episode({**_episode(rng, 3), "offset": np.ones((3, 16), dtype=np.float32)})
+    np.testing.assert_array_equal(ReplayBuffer.open(path)["offset"][:, 0], [0] * 10 + [1] * 3)
+    with pytest.raises(PermissionError):
+        ReplayBuffer.open(path).add_key("other", np.zeros(2))

@@ -31,6 +31,7 @@ def test_the_collector_stacks_steps_into_the_schemas_keys_and_sizes():
         schema.JOINT_TORQUE: np.zeros(schema.N_ARM_JOINTS),
         schema.EE_WRENCH: np.zeros(schema.EE_WRENCH_DIM),
         schema.ACTION: np.zeros(schema.ACTION_DIM),
+        schema.COMMAND_OFFSET: np.zeros(schema.ACTION_DIM),
         schema.OBJECT_STATE: np.zeros(schema.OBJECT_STATE_DIM),
         schema.TIMESTAMP: 0.1,
         schema.CAMERAS[0]: np.zeros((4, 6, 3)),
@@ -52,5 +53,14 @@ def test_columns_follow_the_arm_order():
     assert schema.TORQUE_NAMES[schema.arm_joint_slice("right")][-1] == "right_tau7"
     assert len(schema.ACTION_NAMES) == schema.ACTION_DIM == 16
     assert schema.wrench_force_slice("right") == slice(6, 9)
+
+
+def test_the_commands_sent_add_a_perturbed_demonstrations_offset():
+    action = np.arange(2 * schema.ACTION_DIM, dtype=np.float32).reshape(2, -1)
+    assert schema.commands_sent({schema.ACTION: action}) is action
+    offset = np.full_like(action, 0.25)
+    sent = schema.commands_sent({schema.ACTION: action, schema.COMMAND_OFFSET: offset})
+    np.testing.assert_array_equal(sent, action + 0.25)
+    assert schema.commands_sent({}) is None
     with pytest.raises(ValueError, match="arm must be one of"):
         schema.arm_index("middle")

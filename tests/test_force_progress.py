@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from force_helpers import arm_targets, record_arm
 
-from diffpour.common.schema import arm_joint_slice, gripper_column
+from diffpour.common.schema import COMMAND_OFFSET, arm_joint_slice, gripper_column
 from diffpour.force.evaluation import held_mass_errors, progress_config_for
 from diffpour.force.gravity import default_model
 from diffpour.force.load import load_torque
@@ -116,6 +116,23 @@ def test_servo_replay_weighs_a_moving_arm():
             assert np.max(progress.held_mass[5:, 1]) < tolerance
         else:  # the gravity residual misreads the moving arm by far more
             assert np.mean(error) > 5 * 0.02 or np.mean(progress.measured[5:, 0]) < 0.5
+
+
+def test_servo_replay_drives_the_targets_a_perturbed_demonstration_sent():
+    n = 30
+    q, tau, sent, _ = record_arm(arm_targets(n, amplitude=0.1), payload=0.3)
+    state = np.hstack([q, q, np.ones((n, 2))])
+    offset = np.zeros((n, 16))
+    offset[:, :7] = 0.03 * np.sin(np.arange(n)[:, None] * 0.7 + np.arange(7))
+    action = np.hstack([sent, sent, np.ones((n, 2))]) - offset
+    episode = {"robot_state": state, "joint_torque": np.hstack([tau, tau]), "action": action,
+               COMMAND_OFFSET: offset}
+    cfg = ProgressConfig(load="servo", window=3)
+    error = np.abs(pour_progress(episode, cfg).held_mass[5:, 0] - 0.3)
+    assert np.max(error) < 0.02
+    # Read as the targets, the expert's actions alone misweigh the disturbed arm.
+    del episode[COMMAND_OFFSET]
+    assert np.mean(np.abs(pour_progress(episode, cfg).held_mass[5:, 0] - 0.3)) > 0.05
 
 
 def test_bad_settings_and_steps_are_refused():

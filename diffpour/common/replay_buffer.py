@@ -524,20 +524,23 @@ class ReplayBuffer:
                 del self._data[name]
                 del self._arrays[name]
         for name, value in arrays.items():
-            if name in self._arrays:
-                continue
-            shape = (0, *value.shape[1:])
-            chunk = tuple(chunks.get(name, default_chunks(value.shape, value.dtype)))
-            codec = compressors.get(name, _UNSET)
-            if codec is _UNSET:
-                # numcodecs codecs only fit zarr-2 arrays; in a format-3 store zarr picks.
-                fmt3 = self.root.metadata.zarr_format == 3
-                codec = "auto" if fmt3 else [default_compressor(value.shape, value.dtype)]
-            elif codec is not None and not isinstance(codec, (list, tuple)):
-                codec = [codec]
-            self._arrays[name] = self._data.create_array(
-                name, shape=shape, dtype=value.dtype, chunks=chunk, compressors=codec
-            )
+            if name not in self._arrays:
+                self._prepare_new_array(name, value, chunks.get(name),
+                                        compressors.get(name, _UNSET))
+
+    def _prepare_new_array(self, name: str, value: np.ndarray, chunk, codec) -> None:
+        """An empty (0, ...) data array shaped like ``value``'s steps."""
+        chunk = tuple(chunk or default_chunks(value.shape, value.dtype))
+        if codec is _UNSET:
+            # numcodecs codecs only fit zarr-2 arrays; in a format-3 store zarr picks.
+            fmt3 = self.root.metadata.zarr_format == 3
+            codec = "auto" if fmt3 else [default_compressor(value.shape, value.dtype)]
+        elif codec is not None and not isinstance(codec, (list, tuple)):
+            codec = [codec]
+        self._arrays[name] = self._data.create_array(
+            name, shape=(0, *value.shape[1:]), dtype=value.dtype, chunks=chunk,
+            compressors=codec
+        )
 
     def add_episode(
         self,
@@ -568,6 +571,20 @@ class ReplayBuffer:
         self._ends_array.resize((n + 1,))
         self._ends_array[n] = stop  # commit
         self._episode_ends = np.append(self._episode_ends, np.int64(stop))
+
+    def add_key(self, key: str, value: np.ndarray) -> None:
+        """Adds a data array to a store whose episodes lack it: ``value`` (one step's value)
+        repeated over every committed step, e.g. a key later collections record that
+        reads as a constant for the earlier ones."""
+        if self.read_only:
+            raise PermissionError(f"{self.path}: opened read-only; open with mode='a'")
+        if key in self._arrays:
+            raise ValueError(f"{self.where}: key {key!r} is already in the store")
+        value = np.asarray(value)
+        filled = np.broadcast_to(value, (self.n_steps, *value.shape))
+        self._prepare_new_array(key, filled, None, _UNSET)
+        self._arrays[key].resize(filled.shape)
+        self._arrays[key][:] = filled
 
     def drop_episode(self) -> None:
         """Remove the last episode (un-commits it; its rows are overwritten by the next add)."""

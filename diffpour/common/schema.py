@@ -11,12 +11,19 @@ A zarr replay buffer (README "Bring your own data") holds per step::
     timestamp        float64 ()     seconds
 
 and the simulator adds ground truth that real data lacks: ``object_state`` (14,) (the source's
-and the target's pose [x y z qw qx qy qz]), the expert's ``phase`` and the grain counts.
+and the target's pose [x y z qw qx qy qz]), the expert's ``phase`` and the grain counts; a
+store of perturbed demonstrations (``diffpour.sim.perturbation``) adds ``command_offset``
+(16,), what the joint targets sent differed from the recorded action.
 
 The simulator, the collector, the dataset, the offline evaluation, the force analysis and the
 bag converter take the names and sizes from here. It imports nothing of diffpour: every layer
 may use it.
 """
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
 
 ARMS = ("left", "right")  # the order of every per-arm block: the left arm (it pours) first
 JOINTS_PER_ARM = 7  # KUKA LBR iiwa 7: A1..A7
@@ -39,6 +46,8 @@ EE_WRENCH = "ee_wrench"
 EXTERNAL_TORQUE = "external_torque"
 TIMESTAMP = "timestamp"
 OBJECT_STATE = "object_state"  # simulator only
+# Simulator only, in perturbed demonstrations: the servo's target was action + command_offset.
+COMMAND_OFFSET = "command_offset"
 PHASE = "phase"  # simulator only: the scripted expert's phase id per step
 GRAIN_KEYS = ("grains_source", "grains_target", "grains_spilled", "grains_flight")
 SIM_STEP_KEYS = (PHASE, *GRAIN_KEYS)  # the simulator's int32 per-step keys
@@ -51,6 +60,16 @@ ACTION_NAMES = ROBOT_STATE_NAMES
 TORQUE_NAMES = tuple(f"{arm}_tau{j}" for arm in ARMS for j in range(1, JOINTS_PER_ARM + 1))
 
 GRIPPERS = slice(N_ARM_JOINTS, N_ARM_JOINTS + N_GRIPPERS)  # robot_state's and action's
+
+
+def commands_sent(episode: Mapping[str, Any]) -> Any:
+    """The joint targets the servo received: ``action``, plus ``command_offset`` where a
+    perturbed demonstration stored one (None without ``action``)."""
+    action = episode.get(ACTION)
+    offset = episode.get(COMMAND_OFFSET)
+    if action is None or offset is None:
+        return action
+    return np.asarray(action, dtype=np.float64) + np.asarray(offset, dtype=np.float64)
 
 
 def arm_index(arm: str) -> int:

@@ -13,6 +13,7 @@ import torch
 
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.common.sampler import SequenceSampler, downsample_mask, get_val_mask
+from diffpour.common.schema import COMMAND_OFFSET
 from diffpour.dataset.base_dataset import BaseImageDataset
 from diffpour.dataset.obs_adapter import RGB_DTYPES, ObservationAdapter
 from diffpour.dataset.progress_cache import store_progress
@@ -121,6 +122,10 @@ class PouringImageDataset(BaseImageDataset):
                     f"{adapter.torque_representation!r}), which the store lacks"
                 )
         keys += extra
+        if adapter.observes_progress and COMMAND_OFFSET in on_disk:
+            # The servo replay's targets in perturbed demonstrations (diffpour.sim.perturbation).
+            keys.append(COMMAND_OFFSET)
+            extra.append(COMMAND_OFFSET)
         if in_memory:
             self.replay_buffer = ReplayBuffer.copy_from_path(self.dataset_path, keys=keys)
         else:

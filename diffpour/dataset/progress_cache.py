@@ -2,7 +2,8 @@
 
 The tracker costs about 8 ms per step (both arms), minutes for a 100-episode store, so with a
 ``cache_dir`` each episode's values are kept in a file named by a hash of everything they
-depend on: the episode's ``robot_state``, ``joint_torque`` and ``action``, the settings, the
+depend on: the episode's ``robot_state``, ``joint_torque``, ``action`` (and the
+``command_offset`` of a perturbed demonstration), the settings, the
 arms' tools and the estimate's version (:data:`~diffpour.force.progress.PROGRESS_VERSION`).
 A changed episode, setting or estimate reads another file; a topped-up store computes only
 its new episodes. Files no longer used are never read again: delete the directory to free
@@ -23,7 +24,7 @@ from tqdm import tqdm
 
 from diffpour.common.atomic_write import atomic_open
 from diffpour.common.config import to_plain
-from diffpour.common.schema import ACTION
+from diffpour.common.schema import ACTION, COMMAND_OFFSET
 from diffpour.dataset.progress_obs import (
     PROGRESS_KEY,
     PROGRESS_SHAPE,
@@ -40,7 +41,9 @@ def episode_digest(episode: Mapping[str, np.ndarray], settings: Mapping[str, Any
     """A hash of an episode's inputs and of the settings (plain values) it is computed with."""
     digest = hashlib.sha256(json.dumps({"version": PROGRESS_VERSION, **settings},
                                        sort_keys=True).encode())
-    for key in EPISODE_KEYS:
+    for key in (*EPISODE_KEYS, COMMAND_OFFSET):
+        if key not in episode:  # only perturbed demonstrations have an offset
+            continue
         values = np.ascontiguousarray(episode[key])
         digest.update(f"{key}{values.dtype}{values.shape}".encode())
         digest.update(values.tobytes())
@@ -75,7 +78,8 @@ def store_progress(arrays: Mapping[str, np.ndarray], episode_ends: np.ndarray,
     starts = np.concatenate([[0], ends])[:-1]
     for start, end in tqdm(zip(starts, ends, strict=True), total=len(ends), desc=PROGRESS_KEY,
                            unit="episode", leave=False):
-        episode = {key: arrays[key][start:end] for key in EPISODE_KEYS}
+        episode = {key: arrays[key][start:end] for key in (*EPISODE_KEYS, COMMAND_OFFSET)
+                   if key in arrays}
         path = None
         if cache_dir is not None:
             path = Path(cache_dir) / f"{episode_digest(episode, settings)}.npy"

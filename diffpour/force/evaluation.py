@@ -57,9 +57,10 @@ def segmentation_errors(replay_buffer, cfg: SegmentationConfig, method: str,
         raise ValueError("segmentation_errors needs ground-truth 'data/phase' in the dataset")
     chosen = range(replay_buffer.n_episodes) if episodes is None else episodes
     tracker = progress_config_for(replay_buffer, progress) if method == "progress" else None
+    keys = [k for k in episode_keys(method) + ["phase"] if k in replay_buffer]
     errors = []
     for i in chosen:
-        episode = replay_buffer.get_episode(i, keys=episode_keys(method) + ["phase"])
+        episode = replay_buffer.get_episode(i, keys=keys)
         seg = segment_episode(episode, cfg, method, i, tracker)
         errors.append(event_time_errors(seg.events,
                                         truth_events_of(replay_buffer, episode, idle_phases,

@@ -34,6 +34,7 @@ from diffpour.common.schema import (
     N_ARM_JOINTS,
     ROBOT_STATE_DIM,
     arm_joint_slice,
+    commands_sent,
     gripper_column,
 )
 from diffpour.force.gravity import DualArmModel, default_model
@@ -291,7 +292,7 @@ def _step_arrays(robot_state, joint_torque) -> tuple[np.ndarray, np.ndarray]:
 def pour_progress(episode: Mapping[str, np.ndarray], cfg: ProgressConfig | None = None,
                   model: DualArmModel | None = None) -> PourProgress:
     """The tracker run over a recorded episode (``robot_state``, ``joint_torque`` and, for
-    the servo replay, ``action``)."""
+    the servo replay, ``action`` and a perturbed demonstration's ``command_offset``)."""
     cfg = cfg or ProgressConfig()
     missing = [k for k in ("robot_state", "joint_torque") if k not in episode]
     if cfg.load == "servo" and "action" not in episode:
@@ -301,7 +302,8 @@ def pour_progress(episode: Mapping[str, np.ndarray], cfg: ProgressConfig | None 
                          f"{sorted(episode)}")
     state = np.asarray(episode["robot_state"], dtype=np.float64)
     torque = np.asarray(episode["joint_torque"], dtype=np.float64)
-    action = np.asarray(episode.get("action", state), dtype=np.float64)
+    action = np.asarray(commands_sent(episode) if "action" in episode else state,
+                        dtype=np.float64)
     n = len(state)
     if n == 0 or len(torque) != n or len(action) != n:
         raise ValueError(f"robot_state, joint_torque and action must have the same number "

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.signal import find_peaks, peak_widths, savgol_filter
 
-from diffpour.common.schema import N_ARM_JOINTS, arm_joint_slice, joint_column
+from diffpour.common.schema import COMMAND_OFFSET, N_ARM_JOINTS, arm_joint_slice, joint_column
 
 EVENT_NAMES = ("motion_onset", "pour_start", "pour_end")
 PHASE_NAMES = ("before_motion", "transport", "pouring", "after_pour")
@@ -413,7 +413,8 @@ def check_method(method: str) -> str:
 
 def episode_keys(method: str) -> list[str]:
     """The episode keys a method reads (``timestamp`` where the dataset has it)."""
-    extra = ["robot_state", "action"] if check_method(method) == "progress" else []
+    extra = (["robot_state", "action", COMMAND_OFFSET] if check_method(method) == "progress"
+             else [])
     return ["joint_torque", "timestamp"] + extra
 
 

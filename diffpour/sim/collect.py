@@ -11,7 +11,9 @@ The store's attributes record the collection (``sim_collection``: seeds tried, t
 fill mass [kg] and grain count of every episode, failures), the containers' masses, the
 expert's phase names and the settings that shaped the joint torque (``torque_recording``:
 control rate, interpolated targets, sensor noise and filter), so the force analysis needs no
-replay of the simulator; a store never mixes two such settings.
+replay of the simulator; a store never mixes two such settings. With ``perturbation=...`` the
+commands sent are disturbed while the expert reaches (``diffpour.sim.perturbation``); the
+store records each episode's settings and the offsets sent (``command_offset``).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ FLOAT_KEYS = (schema.ROBOT_STATE, schema.JOINT_TORQUE, schema.EE_WRENCH, schema.
               schema.OBJECT_STATE)
 
 _worker_env = None
+_worker_perturbation = None
 
 
 def episode_arrays(steps: list[dict], cameras) -> dict[str, np.ndarray]:
@@ -46,24 +49,28 @@ def episode_arrays(steps: list[dict], cameras) -> dict[str, np.ndarray]:
     data = {cam: np.stack([s[cam] for s in steps]).astype(np.uint8) for cam in cameras}
     for key in FLOAT_KEYS:
         data[key] = np.stack([s[key] for s in steps]).astype(np.float32)
+    data[schema.COMMAND_OFFSET] = np.stack([s[schema.COMMAND_OFFSET] for s in steps]).astype(
+        np.float32)
     data[schema.TIMESTAMP] = np.array([s[schema.TIMESTAMP] for s in steps], dtype=np.float64)
     for key in schema.SIM_STEP_KEYS:
         data[key] = np.array([s[key] for s in steps], dtype=np.int32)
     return data
 
 
-def _init_worker(env_kwargs: dict) -> None:
-    global _worker_env
+def _init_worker(env_kwargs: dict, perturbation: dict | None = None) -> None:
+    global _worker_env, _worker_perturbation
+    from diffpour.sim.perturbation import CommandPerturbation
     from diffpour.sim.pouring_env import PouringEnv
 
     _worker_env = PouringEnv(**env_kwargs)
+    _worker_perturbation = None if perturbation is None else CommandPerturbation(**perturbation)
 
 
 def _run_seed(seed: int) -> dict[str, Any]:
     from diffpour.sim.expert import run_expert_episode
 
     env = _worker_env
-    success, info, steps = run_expert_episode(env, seed=seed)
+    success, info, steps = run_expert_episode(env, seed=seed, perturbation=_worker_perturbation)
     result = {
         "seed": seed,
         "success": success,
@@ -129,14 +136,27 @@ def _seeds(start: int, tried: set[int]) -> Iterator[int]:
         seed += 1
 
 
-def _record(rb: ReplayBuffer, state: dict, result: dict) -> None:
+def _record(rb: ReplayBuffer, state: dict, result: dict, perturbation: dict | None) -> None:
     state["tried"].append(int(result["seed"]))
     if result["success"]:
         state["episode_seeds"].append(int(result["seed"]))
         state["episode_fill"].append(result["fill"])
+        state["episode_perturbation"].append(perturbation)
     else:
         state["failures"][str(result["seed"])] = result["failure_mode"]
     rb.attrs[ATTRS_KEY] = state
+
+
+def _perturbation_settings(perturbation: Mapping[str, Any] | None) -> dict | None:
+    """The perturbation's validated settings (None: plain demonstrations)."""
+    if perturbation is None:
+        return None
+    from diffpour.sim.perturbation import CommandPerturbation
+
+    try:
+        return CommandPerturbation(**perturbation).to_dict()
+    except TypeError as err:
+        raise ValueError(f"collect: perturbation {dict(perturbation)}: {err}") from None
 
 
 def collect_demonstrations(
@@ -148,13 +168,17 @@ def collect_demonstrations(
     max_attempts: int | None = None,
     env_kwargs: Mapping[str, Any] | None = None,
     progress: bool = True,
+    perturbation: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Fills the store at ``output`` up to ``n_episodes`` successful demonstrations.
 
     Returns a summary: episodes in the store, successes and failures of this call, the
     failure modes. ``max_attempts`` bounds the seeds tried in this call (default
-    ``3 * missing + 10``).
+    ``3 * missing + 10``). ``perturbation`` (``CommandPerturbation``'s fields) disturbs the
+    commands sent (``diffpour.sim.perturbation``); a store may mix perturbed and plain
+    episodes, and records each one's settings.
     """
+    perturbation = _perturbation_settings(perturbation)
     if n_episodes < 0:
         raise ValueError(f"collect: n_episodes must be >= 0, found {n_episodes}")
     if n_workers < 1:
@@ -166,10 +190,12 @@ def collect_demonstrations(
     state.setdefault("episode_seeds", [])
     state.setdefault("failures", {})
     state.setdefault("episode_fill", [])
+    state.setdefault("episode_perturbation", [None] * len(state["episode_seeds"]))
     # A seed is recorded before its episode: an append interrupted in between leaves a seed
     # without an episode, trimmed here.
     state["episode_seeds"] = state["episode_seeds"][: rb.n_episodes]
     state["episode_fill"] = state["episode_fill"][: rb.n_episodes]
+    state["episode_perturbation"] = state["episode_perturbation"][: rb.n_episodes]
     missing = max(0, n_episodes - rb.n_episodes)
     summary = {"output": str(output), "added": 0, "failed": 0, "failure_modes": {}}
     if missing == 0:
@@ -197,6 +223,10 @@ def collect_demonstrations(
             f"collect: {output} holds demonstrations recorded with {dict(recorded)}, this "
             f"collection would record {torque_recording(env_kwargs)}; collect into a new path."
         )
+    if perturbation is not None and rb.n_episodes > 0 and schema.COMMAND_OFFSET not in rb:
+        # The episodes already there sent their actions unchanged.
+        rb.add_key(schema.COMMAND_OFFSET, np.zeros(schema.ACTION_DIM, dtype=np.float32))
+    record_offsets = schema.COMMAND_OFFSET in rb or perturbation is not None
     state["sim_version"] = SIM_VERSION
     _describe_scene(rb, env_kwargs)
     max_attempts = max_attempts or 3 * missing + 10
@@ -206,14 +236,16 @@ def collect_demonstrations(
 
     def handle(result: dict) -> None:
         if result["success"] and summary["added"] < missing:
+            if not record_offsets:  # a plain store keeps its keys
+                del result["data"][schema.COMMAND_OFFSET]
             # Seed first, episode second: episode_ends stays the commit point, and a seed
             # recorded for an episode that never committed is trimmed on the next open.
-            _record(rb, state, result)
+            _record(rb, state, result, perturbation)
             rb.add_episode(result["data"])
             summary["added"] += 1
             bar.update(1)
         elif not result["success"]:
-            _record(rb, state, result)
+            _record(rb, state, result, perturbation)
             summary["failed"] += 1
             modes[result["failure_mode"]] += 1
             bar.set_postfix(failed=summary["failed"])
@@ -222,14 +254,15 @@ def collect_demonstrations(
     attempts = [next(seeds) for _ in range(max_attempts)]
     try:
         if n_workers == 1:
-            _init_worker(env_kwargs)
+            _init_worker(env_kwargs, perturbation)
             for seed in attempts:
                 handle(_run_seed(seed))
                 if summary["added"] >= missing:
                     break
         else:
             ctx = mp.get_context("spawn")  # a forked EGL context is not usable
-            with ctx.Pool(n_workers, initializer=_init_worker, initargs=(env_kwargs,)) as pool:
+            with ctx.Pool(n_workers, initializer=_init_worker,
+                          initargs=(env_kwargs, perturbation)) as pool:
                 for result in pool.imap_unordered(_run_seed, attempts):
                     handle(result)
                     if summary["added"] >= missing:
@@ -262,6 +295,8 @@ def _main() -> None:
             render_size=tuple(cfg.render_size),
             max_attempts=cfg.get("max_attempts"),
             env_kwargs=env_kwargs,
+            perturbation=(OmegaConf.to_container(cfg.perturbation, resolve=True)
+                          if cfg.get("perturbation") else None),
         )
         print(
             f"{summary['output']}: {summary['episodes']} demonstrations "

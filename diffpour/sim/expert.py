@@ -23,6 +23,8 @@ from enum import IntEnum
 import mujoco
 import numpy as np
 
+from diffpour.common.schema import COMMAND_OFFSET
+from diffpour.sim.perturbation import CommandOffsets, CommandPerturbation
 from diffpour.sim.pouring_env import ARMS, JOINT_SPEED_LIMITS, PouringEnv, grasp_rotation
 
 # Fraction of the data-sheet joint speed the expert never exceeds.
@@ -459,25 +461,30 @@ class ScriptedExpert:
 
 
 def run_expert_episode(env: PouringEnv, seed: int, max_steps: int | None = None,
-                       record: bool = True, linger_steps: int = 10):
+                       record: bool = True, linger_steps: int = 10,
+                       perturbation: CommandPerturbation | None = None):
     """Runs one demonstration; returns (success, info, steps) with steps a list of dicts.
 
-    Each step holds the observation the action was chosen from, the action, the expert's
-    phase, the grain counts and the object poses.
+    Each step holds the observation the action was chosen from, the action, the offset the
+    command sent carried (``perturbation``; zeros without one), the expert's phase, the
+    grain counts and the object poses.
     """
     obs = env.reset(seed=seed)
     expert = ScriptedExpert(env, seed=seed)
+    offsets = None if perturbation is None else CommandOffsets(perturbation, seed, env.control_dt)
     max_steps = max_steps or env.config.max_steps
     steps = []
     info = env.info()
     lingered = 0
     for _ in range(max_steps):
         action = expert.act()
+        offset = np.zeros_like(action) if offsets is None else offsets.next(expert.phase)
         if record:
             g = info["grains"]
             steps.append({
                 **obs,
                 "action": action.astype(np.float32),
+                COMMAND_OFFSET: offset.astype(np.float32),
                 "phase": int(expert.phase),
                 "grains_source": g["source"],
                 "grains_target": g["target"],
@@ -485,7 +492,7 @@ def run_expert_episode(env: PouringEnv, seed: int, max_steps: int | None = None,
                 "grains_flight": g["flight"],
                 "object_state": info["object_state"],
             })
-        obs, _, terminated, truncated, info = env.step(action)
+        obs, _, terminated, truncated, info = env.step(action + offset)
         if terminated or truncated:
             break
         if expert.done:

@@ -1,0 +1,84 @@
+"""Perturbed demonstrations (DART): the expert's commands are disturbed as they are sent,
+and the store keeps the expert's own command as the action.
+
+A policy trained only on the expert's states never sees a hand that has drifted from the
+demonstrated path, so in closed loop its errors compound. Here each arm, while it reaches
+(the phases named in ``phases``), executes ``action + offset`` with ``offset`` a slowly
+varying random walk per joint (an Ornstein-Uhlenbeck process: standard deviation ``std``
+[rad], correlation time ``time_constant`` [s]); the expert keeps planning from its own
+commands, so its recorded action leads the disturbed arm back to the demonstrated path —
+the corrective label. Outside those phases the offset decays with the same time constant.
+
+The offsets sent are stored per step as ``command_offset`` (the servo's target was
+``action + command_offset``), and drawn from the episode's seed, so a seed replays exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from diffpour.common import schema
+
+# The offsets' stream is the episode seed's, apart from the expert's own draws.
+_SEED_SALT = 104729
+
+
+@dataclass(frozen=True)
+class CommandPerturbation:
+    std: float = 0.03  # [rad] stationary standard deviation of each joint's offset
+    time_constant: float = 0.5  # [s]
+    phases: tuple[str, ...] = ("LEFT_REACH",)
+
+    def __post_init__(self):
+        from diffpour.sim.expert import Phase
+
+        if not self.std >= 0.0:
+            raise ValueError(f"command perturbation: std must be >= 0, found {self.std}")
+        if not self.time_constant > 0.0:
+            raise ValueError("command perturbation: time_constant must be > 0, found "
+                             f"{self.time_constant}")
+        object.__setattr__(self, "phases", tuple(self.phases))
+        for name in self.phases:
+            if name not in Phase.__members__ or perturbed_arm(name) is None:
+                arm_phases = [p for p in Phase.__members__ if perturbed_arm(p)]
+                raise ValueError(f"command perturbation: phase {name!r} is not one arm's "
+                                 f"phase; choose from {arm_phases}")
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "phases": list(self.phases)}
+
+
+def perturbed_arm(phase_name: str) -> str | None:
+    """The arm a phase is named after, the one it moves (``LEFT_*``, ``RIGHT_*``), None for
+    the others."""
+    arm = phase_name.split("_", 1)[0].lower()
+    return arm if arm in schema.ARMS else None
+
+
+class CommandOffsets:
+    """The offset process of one episode: ``next(phase)`` once per control step."""
+
+    def __init__(self, perturbation: CommandPerturbation, seed: int, control_dt: float):
+        from diffpour.sim.expert import Phase
+
+        self.std = perturbation.std
+        self.decay = math.exp(-control_dt / perturbation.time_constant)
+        self.rng = np.random.default_rng(seed + _SEED_SALT)
+        self.active = {int(Phase[name]): schema.arm_index(perturbed_arm(name))
+                       for name in perturbation.phases}
+        self.offset = np.zeros((len(schema.ARMS), schema.JOINTS_PER_ARM))
+
+    def next(self, phase: int) -> np.ndarray:
+        """The (ACTION_DIM,) offset to add to this step's command (grippers: 0)."""
+        # Drawn at every step whatever the phase: a step's draw depends on the seed alone.
+        shocks = self.rng.standard_normal(self.offset.shape)
+        self.offset *= self.decay
+        arm = self.active.get(int(phase))
+        if arm is not None:
+            self.offset[arm] += self.std * math.sqrt(1.0 - self.decay**2) * shocks[arm]
+        out = np.zeros(schema.ACTION_DIM)
+        out[: schema.N_ARM_JOINTS] = self.offset.reshape(-1)
+        return out

@@ -121,12 +121,17 @@ def test_create_refuses_existing_store_and_attrs_persist(tmp_path):
         ReplayBuffer.open(tmp_path / "a.zarr" / "data")
 
 
+def _store_of(path, rng, lengths) -> ReplayBuffer:
+    rb = ReplayBuffer.create(path)
+    for n in lengths:
+        rb.add_episode(_episode(rng, n))
+    return rb
+
+
 def test_copy_from_path_selected_keys_and_memory_buffer(tmp_path):
     rng = np.random.default_rng(4)
     path = tmp_path / "m.zarr"
-    rb = ReplayBuffer.create(path)
-    for n in (3, 5):
-        rb.add_episode(_episode(rng, n))
+    rb = _store_of(path, rng, (3, 5))
     mem = ReplayBuffer.copy_from_path(path, keys=["camera_0", "robot_state"], progress=False)
     assert mem.backend == "memory" and mem.keys() == ["camera_0", "robot_state"]
     np.testing.assert_array_equal(mem.episode_ends, [3, 8])
@@ -205,9 +210,7 @@ def test_one_step_chunks_hold_the_bytes_zarr_writes(tmp_path, codec):
 def test_add_key_fills_every_committed_step_and_refuses_what_it_would_overwrite(tmp_path):
     rng = np.random.default_rng(3)
     path = tmp_path / "demo.zarr"
-    rb = ReplayBuffer.create(path)
-    for n in (4, 6):
-        rb.add_episode(_episode(rng, n))
+    rb = _store_of(path, rng, (4, 6))
     rb.add_key("offset", np.zeros(16, dtype=np.float32))
     reopened = ReplayBuffer.open(path, mode="a")
     assert reopened["offset"].shape == (10, 16) and reopened["offset"].dtype == np.float32

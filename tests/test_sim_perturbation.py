@@ -8,7 +8,11 @@ from diffpour.common import schema
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.sim.collect import ATTRS_KEY, collect_demonstrations
 from diffpour.sim.expert import Phase
-from diffpour.sim.perturbation import CommandOffsets, CommandPerturbation
+from diffpour.sim.perturbation import (
+    CommandOffsets,
+    CommandPerturbation,
+    source_shift_before_grasp,
+)
 
 DT = 0.1
 LEFT = schema.arm_joint_slice("left")
@@ -48,11 +52,25 @@ def test_bad_perturbations_are_refused_by_name(tmp_path):
         CommandPerturbation(std=-0.1)
     with pytest.raises(ValueError, match="time_constant must be > 0"):
         CommandPerturbation(time_constant=0.0)
+    with pytest.raises(ValueError, match="max_source_shift must be >= 0 or null"):
+        CommandPerturbation(max_source_shift=-0.01)
     store = tmp_path / "never.zarr"
     with pytest.raises(ValueError, match="perturbation.*sigma"):
         collect_demonstrations(store, n_episodes=1, perturbation={"sigma": 0.1},
                                progress=False)
     assert not store.exists()
+
+
+def test_the_source_shift_is_measured_up_to_the_left_grasp():
+    n = 12
+    source = np.zeros((n, schema.OBJECT_STATE_DIM))
+    source[:, 0] = 0.4 + 0.01 * np.arange(n)  # slides 10 mm a step
+    source[:, 7] = 0.3 * np.arange(n)  # the target's moves do not count
+    phases = np.full(n, int(Phase.LEFT_REACH))
+    phases[5:] = Phase.LEFT_GRASP
+    assert source_shift_before_grasp(source, phases) == pytest.approx(0.05)
+    never = np.full(n, int(Phase.LEFT_REACH))
+    assert source_shift_before_grasp(source, never) == pytest.approx(0.11)
 
 
 @pytest.mark.slow
@@ -67,7 +85,8 @@ def test_a_store_mixes_plain_and_perturbed_demonstrations(tmp_path):
     assert summary["episodes"] == 2
     rb = ReplayBuffer.open(path)
     state = rb.attrs[ATTRS_KEY]
-    assert state["episode_perturbation"] == [None, {**settings, "phases": ["LEFT_REACH"]}]
+    assert state["episode_perturbation"] == [
+        None, {**settings, "phases": ["LEFT_REACH"], "max_source_shift": 0.005}]
     plain, perturbed = rb.get_episode(0), rb.get_episode(1)
     assert np.all(plain[schema.COMMAND_OFFSET] == 0.0)  # the earlier episode sent its actions
 
@@ -80,3 +99,6 @@ def test_a_store_mixes_plain_and_perturbed_demonstrations(tmp_path):
     sent = schema.commands_sent(perturbed)[reach[:-1], LEFT]
     action = perturbed[schema.ACTION][reach[:-1], LEFT]
     assert np.abs(q_next - sent).mean() < 0.5 * np.abs(q_next - action).mean()
+    # A demonstration whose disturbed hand shoved the source is not kept.
+    shift = source_shift_before_grasp(perturbed[schema.OBJECT_STATE], perturbed[schema.PHASE])
+    assert shift <= 0.005

@@ -66,15 +66,30 @@ def _init_worker(env_kwargs: dict, perturbation: dict | None = None) -> None:
     _worker_perturbation = None if perturbation is None else CommandPerturbation(**perturbation)
 
 
+def _shoved_the_source(steps: list[dict], perturbation) -> bool:
+    """Whether a perturbed demonstration moved the source further than its settings allow
+    before the left grasp."""
+    if perturbation is None or perturbation.max_source_shift is None:
+        return False
+    from diffpour.sim.perturbation import source_shift_before_grasp
+
+    shift = source_shift_before_grasp(np.stack([s[schema.OBJECT_STATE] for s in steps]),
+                                      np.array([s[schema.PHASE] for s in steps]))
+    return shift > perturbation.max_source_shift
+
+
 def _run_seed(seed: int) -> dict[str, Any]:
     from diffpour.sim.expert import run_expert_episode
 
     env = _worker_env
     success, info, steps = run_expert_episode(env, seed=seed, perturbation=_worker_perturbation)
+    failure_mode = info["failure_mode"] if not success else "none"
+    if success and _shoved_the_source(steps, _worker_perturbation):
+        success, failure_mode = False, "source_pushed"
     result = {
         "seed": seed,
         "success": success,
-        "failure_mode": info["failure_mode"] if not success else "none",
+        "failure_mode": failure_mode,
         "grains": info["grains"],
         "fill": {"fill_mass": float(info["fill_mass"]), "n_grains": int(info["grains"]["total"])},
         "n_steps": len(steps),

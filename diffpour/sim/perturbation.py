@@ -11,6 +11,11 @@ the corrective label. Outside those phases the offset decays with the same time 
 
 The offsets sent are stored per step as ``command_offset`` (the servo's target was
 ``action + command_offset``), and drawn from the episode's seed, so a seed replays exactly.
+
+A disturbed hand sometimes strikes the source on its way in and shoves it across the table;
+such a demonstration may still pour, but a policy trained on it learns the shove (one did,
+pushing the source a median 35 mm before closing). ``max_source_shift`` keeps only the
+demonstrations whose source moved at most that far before the left grasp.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ class CommandPerturbation:
     std: float = 0.03  # [rad] stationary standard deviation of each joint's offset
     time_constant: float = 0.5  # [s]
     phases: tuple[str, ...] = ("LEFT_REACH",)
+    max_source_shift: float | None = 0.005  # [m] before the left grasp; None: keep every one
 
     def __post_init__(self):
         from diffpour.sim.expert import Phase
@@ -40,6 +46,9 @@ class CommandPerturbation:
         if not self.time_constant > 0.0:
             raise ValueError("command perturbation: time_constant must be > 0, found "
                              f"{self.time_constant}")
+        if self.max_source_shift is not None and not self.max_source_shift >= 0.0:
+            raise ValueError("command perturbation: max_source_shift must be >= 0 or null, "
+                             f"found {self.max_source_shift}")
         object.__setattr__(self, "phases", tuple(self.phases))
         for name in self.phases:
             if name not in Phase.__members__ or perturbed_arm(name) is None:
@@ -49,6 +58,17 @@ class CommandPerturbation:
 
     def to_dict(self) -> dict:
         return {**asdict(self), "phases": list(self.phases)}
+
+
+def source_shift_before_grasp(object_state: np.ndarray, phase: np.ndarray) -> float:
+    """How far [m] the source moved on the table between an episode's first step and its
+    first step of the left grasp (its last step when it never got there)."""
+    from diffpour.sim.expert import Phase
+
+    xy = np.asarray(object_state)[:, :2]  # object_state: the source's pose first
+    grasp = np.flatnonzero(np.asarray(phase) == Phase.LEFT_GRASP)
+    until = int(grasp[0]) if len(grasp) else len(xy) - 1
+    return float(np.linalg.norm(xy[until] - xy[0]))
 
 
 def perturbed_arm(phase_name: str) -> str | None:

@@ -45,6 +45,21 @@ def test_the_offset_has_the_requested_spread_and_follows_the_seed():
     assert not np.allclose(again, _offsets(phases[:50], seed=1, std=0.02, time_constant=0.3))
 
 
+def test_the_offset_fades_as_the_hand_nears_its_grasp():
+    phases = [Phase.LEFT_REACH] * 30
+    plain = _offsets(phases, std=0.03)
+    distances = iter(np.linspace(0.3, 0.0, 30))
+    process = CommandOffsets(CommandPerturbation(std=0.03, fade_distance=0.1), 0, DT)
+    faded = []
+    for p in phases:
+        d = next(distances)
+        faded.append(process.next(int(p), lambda arm, d=d: d if arm == "left" else np.inf))
+    faded = np.array(faded)
+    scale = np.minimum(1.0, np.linspace(0.3, 0.0, 30) / 0.1)
+    np.testing.assert_allclose(faded, plain * scale[:, None])
+    assert np.all(faded[-1] == 0.0)
+
+
 def test_bad_perturbations_are_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match="'POUR' is not one arm's phase"):
         CommandPerturbation(phases=("POUR",))
@@ -52,6 +67,8 @@ def test_bad_perturbations_are_refused_by_name(tmp_path):
         CommandPerturbation(std=-0.1)
     with pytest.raises(ValueError, match="time_constant must be > 0"):
         CommandPerturbation(time_constant=0.0)
+    with pytest.raises(ValueError, match="fade_distance must be >= 0"):
+        CommandPerturbation(fade_distance=-1.0)
     with pytest.raises(ValueError, match="max_source_shift must be >= 0 or null"):
         CommandPerturbation(max_source_shift=-0.01)
     store = tmp_path / "never.zarr"
@@ -86,7 +103,8 @@ def test_a_store_mixes_plain_and_perturbed_demonstrations(tmp_path):
     rb = ReplayBuffer.open(path)
     state = rb.attrs[ATTRS_KEY]
     assert state["episode_perturbation"] == [
-        None, {**settings, "phases": ["LEFT_REACH"], "max_source_shift": 0.005}]
+        None, {**settings, "phases": ["LEFT_REACH"], "max_source_shift": 0.005,
+               "fade_distance": 0.0}]
     plain, perturbed = rb.get_episode(0), rb.get_episode(1)
     assert np.all(plain[schema.COMMAND_OFFSET] == 0.0)  # the earlier episode sent its actions
 

@@ -155,6 +155,7 @@ class ScriptedExpert:
         self.q_cmd = {arm: env.home_q[7 * k : 7 * k + 7].copy() for k, arm in enumerate(ARMS)}
         self.grip = {"left": 0.0, "right": 0.0}
         self.phase = Phase.RIGHT_REACH
+        self.grasp_goal: dict[str, np.ndarray] = {}  # each reach's grasp TCP position
         self.done = False
         self._script = self._run()
 
@@ -166,6 +167,12 @@ class ScriptedExpert:
 
     def _tcp_cmd(self, arm: str) -> tuple[np.ndarray, np.ndarray]:
         return self.env.ik[arm].forward(self.q_cmd[arm])
+
+    def distance_to_grasp(self, arm: str) -> float:
+        """How far [m] the arm's commanded TCP is from its reach's grasp position (inf
+        before its reach begins)."""
+        goal = self.grasp_goal.get(arm)
+        return math.inf if goal is None else float(np.linalg.norm(self._tcp_cmd(arm)[0] - goal))
 
     def _solve(self, arm: str, pos: np.ndarray, rot: np.ndarray, q_from: np.ndarray):
         k = ARMS.index(arm)
@@ -297,6 +304,7 @@ class ScriptedExpert:
 
     def _reach_and_grasp(self, arm: str, name: str, reach: Phase, grasp: Phase) -> Iterator:
         pos, rot, waypoints = self.reach_poses(arm, name)
+        self.grasp_goal[arm] = pos
         for waypoint, waypoint_rot in waypoints:
             yield from self._move(arm, waypoint, waypoint_rot, reach)
         yield from self._move(arm, pos, rot, reach)
@@ -478,7 +486,8 @@ def run_expert_episode(env: PouringEnv, seed: int, max_steps: int | None = None,
     lingered = 0
     for _ in range(max_steps):
         action = expert.act()
-        offset = np.zeros_like(action) if offsets is None else offsets.next(expert.phase)
+        offset = (np.zeros_like(action) if offsets is None
+                  else offsets.next(expert.phase, expert.distance_to_grasp))
         if record:
             g = info["grains"]
             steps.append({

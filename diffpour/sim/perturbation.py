@@ -15,7 +15,9 @@ The offsets sent are stored per step as ``command_offset`` (the servo's target w
 A disturbed hand sometimes strikes the source on its way in and shoves it across the table;
 such a demonstration may still pour, but a policy trained on it learns the shove (one did,
 pushing the source a median 35 mm before closing). ``max_source_shift`` keeps only the
-demonstrations whose source moved at most that far before the left grasp.
+demonstrations whose source moved at most that far before the left grasp, and
+``fade_distance`` scales each arm's offset down linearly to zero as its commanded hand comes
+within that distance of its grasp position, so that the fingers arrive undisturbed.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ class CommandPerturbation:
     time_constant: float = 0.5  # [s]
     phases: tuple[str, ...] = ("LEFT_REACH",)
     max_source_shift: float | None = 0.005  # [m] before the left grasp; None: keep every one
+    fade_distance: float = 0.0  # [m] the offset fades to zero as the hand comes this close
+    # to its grasp position (0: no fade)
 
     def __post_init__(self):
         from diffpour.sim.expert import Phase
@@ -49,6 +53,9 @@ class CommandPerturbation:
         if self.max_source_shift is not None and not self.max_source_shift >= 0.0:
             raise ValueError("command perturbation: max_source_shift must be >= 0 or null, "
                              f"found {self.max_source_shift}")
+        if not self.fade_distance >= 0.0:
+            raise ValueError("command perturbation: fade_distance must be >= 0, found "
+                             f"{self.fade_distance}")
         object.__setattr__(self, "phases", tuple(self.phases))
         for name in self.phases:
             if name not in Phase.__members__ or perturbed_arm(name) is None:
@@ -85,20 +92,26 @@ class CommandOffsets:
         from diffpour.sim.expert import Phase
 
         self.std = perturbation.std
+        self.fade_distance = perturbation.fade_distance
         self.decay = math.exp(-control_dt / perturbation.time_constant)
         self.rng = np.random.default_rng(seed + _SEED_SALT)
         self.active = {int(Phase[name]): schema.arm_index(perturbed_arm(name))
                        for name in perturbation.phases}
         self.offset = np.zeros((len(schema.ARMS), schema.JOINTS_PER_ARM))
 
-    def next(self, phase: int) -> np.ndarray:
-        """The (ACTION_DIM,) offset to add to this step's command (grippers: 0)."""
+    def next(self, phase: int, distance_to_grasp=None) -> np.ndarray:
+        """The (ACTION_DIM,) offset to add to this step's command (grippers: 0);
+        ``distance_to_grasp(arm)`` [m] drives the fade (``fade_distance``)."""
         # Drawn at every step whatever the phase: a step's draw depends on the seed alone.
         shocks = self.rng.standard_normal(self.offset.shape)
         self.offset *= self.decay
         arm = self.active.get(int(phase))
         if arm is not None:
             self.offset[arm] += self.std * math.sqrt(1.0 - self.decay**2) * shocks[arm]
+        scale = np.ones((len(schema.ARMS), 1))
+        if self.fade_distance > 0.0 and distance_to_grasp is not None:
+            scale[:, 0] = [min(1.0, distance_to_grasp(arm) / self.fade_distance)
+                           for arm in schema.ARMS]
         out = np.zeros(schema.ACTION_DIM)
-        out[: schema.N_ARM_JOINTS] = self.offset.reshape(-1)
+        out[: schema.N_ARM_JOINTS] = (scale * self.offset).reshape(-1)
         return out

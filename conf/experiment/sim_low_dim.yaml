@@ -7,7 +7,9 @@
 # D's noise (row G) grasped the full source most often: 19 right and 10 left grasps of 20 on
 # simulator version 5 (trained on version 4) after 38 training minutes on 2 cores (row E,
 # D's noise: 19 and 6). Trained on version-5 demonstrations (row I): 19 and 3 after its 22
-# epochs, which took 72 minutes on a slower host (15 epochs fitted the budget there).
+# epochs, which took 72 minutes on a slower host (15 epochs fitted the budget there). With 80
+# perturbed demonstrations added (row K, task.dataset_path=data/sim_pouring_low_dim_dart.zarr):
+# 18 and 9 at the budget, but the left hand learnt to shove the source (see the study).
 #
 #   python train.py +experiment=sim_low_dim
 #   python eval.py checkpoint=outputs/.../checkpoints/latest.ckpt

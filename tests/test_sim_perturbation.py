@@ -26,7 +26,7 @@ def _offsets(phases, seed=0, **settings):
 
 def test_only_the_reaching_arm_is_disturbed_and_its_offset_decays_after():
     phases = [Phase.RIGHT_REACH] * 10 + [Phase.LEFT_REACH] * 60 + [Phase.LEFT_GRASP] * 20
-    out = _offsets(phases, std=0.03, time_constant=0.5)
+    out = _offsets(phases, std=0.03, time_constant=0.5, fade_distance=0.0)
     assert np.all(out[:10] == 0.0)  # the right reach is not perturbed by default
     assert np.all(out[:, RIGHT] == 0.0) and np.all(out[:, schema.GRIPPERS] == 0.0)
     assert np.all(np.abs(out[10:70, LEFT]).max(axis=0) > 0.005)
@@ -36,7 +36,7 @@ def test_only_the_reaching_arm_is_disturbed_and_its_offset_decays_after():
 
 def test_the_offset_has_the_requested_spread_and_follows_the_seed():
     phases = [Phase.LEFT_REACH] * 4000
-    out = _offsets(phases, std=0.02, time_constant=0.3)[100:, LEFT]
+    out = _offsets(phases, std=0.02, time_constant=0.3, fade_distance=0.0)[100:, LEFT]
     assert out.std() == pytest.approx(0.02, rel=0.15)
     lag = np.corrcoef(out[1:].ravel(), out[:-1].ravel())[0, 1]
     assert lag == pytest.approx(np.exp(-DT / 0.3), abs=0.05)
@@ -47,7 +47,7 @@ def test_the_offset_has_the_requested_spread_and_follows_the_seed():
 
 def test_the_offset_fades_as_the_hand_nears_its_grasp():
     phases = [Phase.LEFT_REACH] * 30
-    plain = _offsets(phases, std=0.03)
+    plain = _offsets(phases, std=0.03, fade_distance=0.0)
     distances = iter(np.linspace(0.3, 0.0, 30))
     process = CommandOffsets(CommandPerturbation(std=0.03, fade_distance=0.1), 0, DT)
     faded = []
@@ -104,7 +104,7 @@ def test_a_store_mixes_plain_and_perturbed_demonstrations(tmp_path):
     state = rb.attrs[ATTRS_KEY]
     assert state["episode_perturbation"] == [
         None, {**settings, "phases": ["LEFT_REACH"], "max_source_shift": 0.005,
-               "fade_distance": 0.0}]
+               "fade_distance": 0.08}]
     plain, perturbed = rb.get_episode(0), rb.get_episode(1)
     assert np.all(plain[schema.COMMAND_OFFSET] == 0.0)  # the earlier episode sent its actions
 

@@ -39,8 +39,10 @@ class CommandPerturbation:
     time_constant: float = 0.5  # [s]
     phases: tuple[str, ...] = ("LEFT_REACH",)
     max_source_shift: float | None = 0.005  # [m] before the left grasp; None: keep every one
-    fade_distance: float = 0.0  # [m] the offset fades to zero as the hand comes this close
-    # to its grasp position (0: no fade)
+    fade_distance: float = 0.08  # [m] the offset fades to zero as the hand comes this close
+    # to its grasp position (0: no fade): on seeds 100-119 the source moved a median 0.3 mm
+    # before the grasp, 15 of 20 within 5 mm (no fade: 7.3 mm, 4 of 20;
+    # benchmarks/bench_perturbation_push.py)
 
     def __post_init__(self):
         from diffpour.sim.expert import Phase

@@ -1,11 +1,11 @@
 """How often a perturbed demonstration shoves the source before the left grasp, per setting.
 
-    python benchmarks/bench_perturbation_push.py --seeds 100-119 --fade 0,0.08 \
-        --json reports/perturbation_fade_probe.json
+    python benchmarks/bench_perturbation_push.py --seeds 100-119 --fade 0 \
+        --json reports/perturbation_push_fade0.json     # and --fade 0.08 (..._fade008.json)
 
 Runs the scripted expert with ``CommandPerturbation(std, time_constant, fade_distance=F)`` on
 each seed for each fade F, and reports how many demonstrations succeeded, how far the source
-moved on the table before the left grasp (``source_shift_before_grasp``), and how many a
+moved on the table before the left grasp (``steps_source_shift``), and how many a
 collection with ``max_source_shift`` would keep. Seeds run one after another in one process.
 """
 
@@ -14,21 +14,16 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
-
 import diffpour.sim  # noqa: F401  (selects headless rendering before mujoco loads)
-from diffpour.common import schema
 from diffpour.sim.expert import run_expert_episode
-from diffpour.sim.perturbation import CommandPerturbation, source_shift_before_grasp
+from diffpour.sim.perturbation import CommandPerturbation, steps_source_shift
 from diffpour.sim.pouring_env import PouringEnv
 
 
 def run_seed(env: PouringEnv, seed: int, perturbation: CommandPerturbation) -> dict:
     success, info, steps = run_expert_episode(env, seed, perturbation=perturbation)
-    shift = source_shift_before_grasp(np.stack([s[schema.OBJECT_STATE] for s in steps]),
-                                      np.array([s[schema.PHASE] for s in steps]))
     return {"seed": seed, "success": success, "failure_mode": info["failure_mode"],
-            "shift_mm": round(1e3 * shift, 1)}
+            "shift_mm": round(1e3 * steps_source_shift(steps), 1)}
 
 
 def summarize(rows: list[dict], max_shift_mm: float) -> dict:

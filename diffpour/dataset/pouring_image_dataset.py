@@ -114,6 +114,9 @@ class PouringImageDataset(BaseImageDataset):
         inputs = adapter.conversion_inputs(stored)
         keys = self.rgb_keys + stored + ["action"]
         extra = [k for k in inputs if k not in keys]
+        if adapter.observes_progress and COMMAND_OFFSET in on_disk:
+            # The servo replay's targets in perturbed demonstrations (diffpour.sim.perturbation).
+            extra.append(COMMAND_OFFSET)
         for key in extra:
             if key not in on_disk:
                 raise ValueError(
@@ -122,10 +125,6 @@ class PouringImageDataset(BaseImageDataset):
                     f"{adapter.torque_representation!r}), which the store lacks"
                 )
         keys += extra
-        if adapter.observes_progress and COMMAND_OFFSET in on_disk:
-            # The servo replay's targets in perturbed demonstrations (diffpour.sim.perturbation).
-            keys.append(COMMAND_OFFSET)
-            extra.append(COMMAND_OFFSET)
         if in_memory:
             self.replay_buffer = ReplayBuffer.copy_from_path(self.dataset_path, keys=keys)
         else:

@@ -412,7 +412,8 @@ def check_method(method: str) -> str:
 
 
 def episode_keys(method: str) -> list[str]:
-    """The episode keys a method reads (``timestamp`` where the dataset has it)."""
+    """The episode keys a method reads (``timestamp``, and a perturbed demonstration's
+    ``command_offset``, where the dataset has them)."""
     extra = (["robot_state", "action", COMMAND_OFFSET] if check_method(method) == "progress"
              else [])
     return ["joint_torque", "timestamp"] + extra

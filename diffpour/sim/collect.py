@@ -71,11 +71,9 @@ def _shoved_the_source(steps: list[dict], perturbation) -> bool:
     before the left grasp."""
     if perturbation is None or perturbation.max_source_shift is None:
         return False
-    from diffpour.sim.perturbation import source_shift_before_grasp
+    from diffpour.sim.perturbation import steps_source_shift
 
-    shift = source_shift_before_grasp(np.stack([s[schema.OBJECT_STATE] for s in steps]),
-                                      np.array([s[schema.PHASE] for s in steps]))
-    return shift > perturbation.max_source_shift
+    return steps_source_shift(steps) > perturbation.max_source_shift
 
 
 def _run_seed(seed: int) -> dict[str, Any]:

@@ -80,6 +80,12 @@ def source_shift_before_grasp(object_state: np.ndarray, phase: np.ndarray) -> fl
     return float(np.linalg.norm(xy[until] - xy[0]))
 
 
+def steps_source_shift(steps: list[dict]) -> float:
+    """``source_shift_before_grasp`` of an episode recorded as ``run_expert_episode``'s steps."""
+    return source_shift_before_grasp(np.stack([s[schema.OBJECT_STATE] for s in steps]),
+                                     np.array([s[schema.PHASE] for s in steps]))
+
+
 def perturbed_arm(phase_name: str) -> str | None:
     """The arm a phase is named after, the one it moves (``LEFT_*``, ``RIGHT_*``), None for
     the others."""

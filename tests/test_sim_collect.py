@@ -172,3 +172,48 @@ def test_frames_are_rendered_for_camera_policies_and_for_stores_that_hold_them(s
     assert not _needs_frames(fresh, [])  # a camera-free policy's new store: no frames
     assert _needs_frames(fresh, [[3, *SIZE]])
     assert _needs_frames(store, [])  # topping up a store with frames keeps its keys
+
+
+PERTURBED = {"n_demonstrations": 1, "seed_offset": 100,
+             "settings": {"std": 0.03, "time_constant": 0.5}}
+
+
+def test_task_dataset_refuses_more_perturbed_demonstrations_than_demonstrations(tmp_path):
+    path = tmp_path / "demos.zarr"
+    with pytest.raises(ValueError, match=r"perturbed.n_demonstrations must be between 1 and "
+                                         r"task.dataset.n_demonstrations \(2\), found 3"):
+        make_sim_pouring_dataset(path, SHAPE_META, n_demonstrations=2,
+                                 perturbed={**PERTURBED, "n_demonstrations": 3})
+    assert not path.exists()  # refused before anything was collected
+
+
+@pytest.mark.slow
+def test_task_dataset_tops_up_with_perturbed_demonstrations_and_checks_them(store, tmp_path):
+    import shutil
+
+    mixed = tmp_path / "mixed.zarr"
+    shutil.copytree(store, mixed)
+    n_plain = ReplayBuffer.open(mixed).n_episodes
+    # A plain store that already has the episodes but not the perturbed ones is refused.
+    with pytest.raises(ValueError, match=r"holds 0 perturbed demonstrations; the config asks "
+                                         r"for 1 with \{'std': 0.03"):
+        make_sim_pouring_dataset(mixed, SHAPE_META, n_demonstrations=n_plain,
+                                 perturbed=PERTURBED, horizon=8, n_obs_steps=3, n_action_steps=6)
+    assert ReplayBuffer.open(mixed).n_episodes == n_plain
+
+    make_sim_pouring_dataset(mixed, SHAPE_META, n_demonstrations=n_plain + 1,
+                             perturbed=PERTURBED, collect_workers=1, horizon=8, n_obs_steps=3,
+                             n_action_steps=6)
+    state = ReplayBuffer.open(mixed).attrs[ATTRS_KEY]
+    assert ReplayBuffer.open(mixed).n_episodes == n_plain + 1
+    assert state["episode_perturbation"][:n_plain] == [None] * n_plain
+    assert state["episode_perturbation"][-1]["std"] == 0.03
+    assert state["episode_seeds"][-1] >= 100
+
+    # Asked for other settings, the same store is refused, and nothing is added to it.
+    other = {**PERTURBED, "settings": {"std": 0.02, "time_constant": 0.5}}
+    with pytest.raises(ValueError, match=r"holds 1 perturbed demonstrations \(settings "
+                                         r"\{'std': 0.03.*asks for 1 with \{'std': 0.02"):
+        make_sim_pouring_dataset(mixed, SHAPE_META, n_demonstrations=n_plain + 1,
+                                 perturbed=other, horizon=8, n_obs_steps=3, n_action_steps=6)
+    assert ReplayBuffer.open(mixed).n_episodes == n_plain + 1

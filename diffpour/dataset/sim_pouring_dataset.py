@@ -10,7 +10,7 @@ from diffpour.common.config import to_plain
 from diffpour.common.replay_buffer import ReplayBuffer
 from diffpour.common.schema import CAMERAS
 from diffpour.dataset.pouring_image_dataset import PouringImageDataset
-from diffpour.sim.collect import collect_demonstrations
+from diffpour.sim.collect import ATTRS_KEY, collect_demonstrations, perturbation_settings
 
 
 def _needs_frames(dataset_path, rgb_shapes) -> bool:
@@ -30,6 +30,7 @@ def make_sim_pouring_dataset(
     collect_workers: int = 2,
     collect_seed_offset: int = 0,
     render_size: tuple[int, int] | None = None,
+    perturbed: Mapping[str, Any] | None = None,
     **dataset_kwargs,
 ) -> PouringImageDataset:
     """A PouringImageDataset on ``dataset_path``, collecting the missing demonstrations first.
@@ -37,17 +38,51 @@ def make_sim_pouring_dataset(
     A store that already holds ``n_demonstrations`` is used as is; a partial one (an
     interrupted collection) is completed. ``render_size`` defaults to the camera shape in
     ``shape_meta``; without camera keys the store holds no frames.
+
+    ``perturbed`` (``n_demonstrations``, ``seed_offset``, ``settings``: CommandPerturbation's
+    fields) makes that many of the demonstrations perturbed ones (``diffpour.sim.perturbation``),
+    collected after the plain ones from their own seeds; a store whose perturbed episodes are
+    not those is refused, naming what it holds.
     """
     meta = to_plain(shape_meta)
     rgb = [v["shape"] for v in meta["obs"].values() if v.get("type") == "rgb"]
     if render_size is None:
         render_size = tuple(rgb[0][1:3]) if rgb else (240, 320)
-    collect_demonstrations(
-        output=dataset_path,
-        n_episodes=int(n_demonstrations),
-        seed_offset=int(collect_seed_offset),
-        n_workers=int(collect_workers),
-        render_size=tuple(int(v) for v in render_size),
-        env_kwargs=None if _needs_frames(dataset_path, rgb) else {"cameras": ()},
-    )
+    n_perturbed, settings = _perturbed_share(perturbed, int(n_demonstrations))
+    env_kwargs = None if _needs_frames(dataset_path, rgb) else {"cameras": ()}
+    collect = dict(output=dataset_path, n_workers=int(collect_workers),
+                   render_size=tuple(int(v) for v in render_size), env_kwargs=env_kwargs)
+    collect_demonstrations(n_episodes=int(n_demonstrations) - n_perturbed,
+                           seed_offset=int(collect_seed_offset), **collect)
+    if n_perturbed:
+        collect_demonstrations(n_episodes=int(n_demonstrations),
+                               seed_offset=int(perturbed.get("seed_offset", 0)),
+                               perturbation=settings, **collect)
+        _check_perturbed(dataset_path, n_perturbed, settings)
     return PouringImageDataset(dataset_path=dataset_path, shape_meta=meta, **dataset_kwargs)
+
+
+def _perturbed_share(perturbed: Mapping[str, Any] | None, n_demonstrations: int
+                     ) -> tuple[int, dict | None]:
+    """How many of the demonstrations are perturbed, and with which validated settings."""
+    if not perturbed or not perturbed.get("n_demonstrations"):
+        return 0, None
+    n = int(perturbed["n_demonstrations"])
+    if not 0 < n <= n_demonstrations:
+        raise ValueError(f"task.dataset.perturbed.n_demonstrations must be between 1 and "
+                         f"task.dataset.n_demonstrations ({n_demonstrations}), found {n}")
+    return n, perturbation_settings(to_plain(perturbed.get("settings") or {}))
+
+
+def _check_perturbed(dataset_path, n_perturbed: int, settings: dict) -> None:
+    """Refuses a store whose perturbed episodes are not the ones the config asks for."""
+    recorded = ReplayBuffer.open(dataset_path).attrs[ATTRS_KEY].get("episode_perturbation", [])
+    found = [s for s in recorded if s is not None]
+    if len(found) != n_perturbed or any(dict(s) != settings for s in found):
+        other = sorted({str(dict(s)) for s in found if dict(s) != settings})
+        raise ValueError(
+            f"{dataset_path} holds {len(found)} perturbed demonstrations"
+            + (f" (settings {', '.join(other)})" if other else "")
+            + f"; the config asks for {n_perturbed} with {settings}: give the task a new "
+            "dataset_path"
+        )

@@ -160,7 +160,7 @@ def _record(rb: ReplayBuffer, state: dict, result: dict, perturbation: dict | No
     rb.attrs[ATTRS_KEY] = state
 
 
-def _perturbation_settings(perturbation: Mapping[str, Any] | None) -> dict | None:
+def perturbation_settings(perturbation: Mapping[str, Any] | None) -> dict | None:
     """The perturbation's validated settings (None: plain demonstrations)."""
     if perturbation is None:
         return None
@@ -191,7 +191,7 @@ def collect_demonstrations(
     commands sent (``diffpour.sim.perturbation``); a store may mix perturbed and plain
     episodes, and records each one's settings.
     """
-    perturbation = _perturbation_settings(perturbation)
+    perturbation = perturbation_settings(perturbation)
     if n_episodes < 0:
         raise ValueError(f"collect: n_episodes must be >= 0, found {n_episodes}")
     if n_workers < 1:

@@ -3,13 +3,12 @@
 # containers' poses and each hand's pose from forward kinematics; no cameras), sized for a
 # 2-core CPU: reports/study_sim_low_dim.md lists what each setting measured
 # (reports/study_sim_low_dim_notes.md says why). Absolute joint targets and training-time
-# noise on the joint state, hand poses and torque made the grasps (rows C -> D); twice row
-# D's noise (row G) grasped the full source most often: 19 right and 10 left grasps of 20 on
-# simulator version 5 (trained on version 4) after 38 training minutes on 2 cores (row E,
-# D's noise: 19 and 6). Trained on version-5 demonstrations (row I): 19 and 3 after its 22
-# epochs, which took 72 minutes on a slower host (15 epochs fitted the budget there). With 80
-# perturbed demonstrations added (row K, task.dataset_path=data/sim_pouring_low_dim_dart.zarr):
-# 18 and 9 at the budget, but the left hand learnt to shove the source (see the study).
+# noise on the joint state, hand poses and torque made the grasps (rows C -> D, twice D's
+# noise: row G). 180 demonstrations, 80 of them with the left reach's commands perturbed
+# (faded out near the grasp, shoves refused), and the 45-minute budget spent on 48 epochs
+# (43 fitted on a host at 0.084 s per step) is row N: 20 right and 17 left grasps of 20, 3
+# pours, no success. The same data for 10 epochs (row L): 20 and 12; 180 plain ones: 20
+# and 11 (row M).
 #
 #   python train.py +experiment=sim_low_dim
 #   python eval.py checkpoint=outputs/.../checkpoints/latest.ckpt
@@ -23,9 +22,13 @@ defaults:
 exp_name: sim_low_dim
 
 task:
-  dataset_path: data/sim_pouring_low_dim.zarr
+  dataset_path: data/sim_pouring_low_dim_perturbed.zarr
   dataset:
-    n_demonstrations: 100
+    n_demonstrations: 180     # 100 plain (seeds 0-), then 80 perturbed (seeds 100-)
+    perturbed:
+      n_demonstrations: 80
+      seed_offset: 100
+      settings: {std: 0.03, time_constant: 0.5}   # rad, s; the collector's fade and shove limit
   env_runner:
     n_trials: 20
 
@@ -58,7 +61,7 @@ optimizer:
   lr: 3.0e-4
 
 training:
-  num_epochs: 22              # with batch 128, the cosine schedule ends near the budget
+  num_epochs: 48              # 626 steps each at batch 128; the budget ends it on a slow host
   max_train_minutes: 45
   lr_warmup_steps: 300
   val_every: 5

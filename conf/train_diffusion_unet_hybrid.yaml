@@ -60,6 +60,9 @@ policy:
   n_groups: 8
   cond_predict_scale: true
   action_representation: ${action_representation}
+  # Gripper commands above this are executed fully closed (null: as predicted); the
+  # simulated gripper is a position servo, so a command short of 1 grips with less force.
+  gripper_close_threshold: null
   # Inference only: encode each camera frame once and reuse its features while it stays in
   # the observation history (the same actions to float rounding). Pays when one frame arrives
   # per call, as at the policy server (it builds the policy from this config); rollouts that

@@ -7,8 +7,9 @@
 # noise: row G). 180 demonstrations, 80 of them with the left reach's commands perturbed
 # (faded out near the grasp, shoves refused), and the 45-minute budget spent on 48 epochs
 # (43 fitted on a host at 0.084 s per step) is row N: 20 right and 17 left grasps of 20, 3
-# pours, no success. The same data for 10 epochs (row L): 20 and 12; 180 plain ones: 20
-# and 11 (row M).
+# pours, no success; with closing gripper commands executed fully closed (below) 18 left
+# grasps, 5 pours, 2 successes (seeds 2,000,000-019: 19, 5, 0). The same data for 10 epochs
+# (row L): 20 and 12; 180 plain ones: 20 and 11 (row M).
 #
 #   python train.py +experiment=sim_low_dim
 #   python eval.py checkpoint=outputs/.../checkpoints/latest.ckpt
@@ -48,6 +49,10 @@ policy:
   num_inference_steps: 100
   noise_scheduler:
     prediction_type: sample
+  # Closing commands executed fully closed: as predicted (0.93-0.98 late in a trial) the
+  # simulated gripper let the source slip (row N: 17 left grasps, 3 pours, 0 successes;
+  # closed: 18, 5, 2).
+  gripper_close_threshold: 0.5
 
 dataloader:
   batch_size: 128             # row A of the study: 0.35 s per step on 2 cores

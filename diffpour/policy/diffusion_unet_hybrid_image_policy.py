@@ -64,6 +64,38 @@ def execution_slice(n_obs_steps: int, n_action_steps: int, n_latency_steps: int 
     return slice(start, start + n_action_steps)
 
 
+def close_grippers(action: torch.Tensor, gripper_dims: slice, threshold: float) -> torch.Tensor:
+    """Gripper commands above ``threshold`` set to 1.0 (fully closed); the rest unchanged.
+
+    A gripper that is a position servo squeezes in proportion to how far its command lies
+    past the contact, so a closing command the policy predicts a little short of 1 holds the
+    container with less force than the demonstrations' 1.0 did.
+    """
+    grippers = action[..., gripper_dims]
+    closed = torch.where(grippers > threshold, torch.ones_like(grippers), grippers)
+    return torch.cat([action[..., : gripper_dims.start], closed,
+                      action[..., gripper_dims.stop :]], dim=-1)
+
+
+def _check_gripper_close(threshold: float | None, shape_meta: Mapping
+                         ) -> tuple[float | None, slice | None]:
+    """The threshold, and the action dims that are grippers (those after ``joint_dims``)."""
+    if threshold is None:
+        return None, None
+    threshold = float(threshold)
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"policy: gripper_close_threshold must be in (0, 1), found {threshold}")
+    action = shape_meta["action"]
+    dim, joint_dims = int(action["shape"][0]), action.get("joint_dims")
+    if joint_dims is None or not 0 < int(joint_dims) < dim:
+        raise ValueError(
+            "policy: gripper_close_threshold needs shape_meta.action.joint_dims (the leading "
+            f"joint dims; the grippers follow them) below the action dim {dim}, found "
+            f"{joint_dims!r}"
+        )
+    return threshold, slice(int(joint_dims), dim)
+
+
 class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
     def __init__(
         self,
@@ -83,6 +115,7 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         action_representation: str = "absolute",
         cache_frames: bool = False,
         obs_noise: Mapping[str, float] | None = None,
+        gripper_close_threshold: float | None = None,
     ):
         super().__init__()
         self.action_representation = action_representation
@@ -109,6 +142,8 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         self.rgb_keys = [k for k, m in shape_meta["obs"].items() if m.get("type") == "rgb"]
         self.obs_noise = self._check_obs_noise(obs_noise or {})
         self.action_dim = action_shape[0]
+        self.gripper_close_threshold, self.gripper_dims = _check_gripper_close(
+            gripper_close_threshold, shape_meta)
         self.horizon = horizon
         self.n_action_steps = n_action_steps
         self.n_obs_steps = n_obs_steps
@@ -297,6 +332,9 @@ class DiffusionUnetHybridImagePolicy(BaseImagePolicy):
         action_pred = self.normalizer["action"].unnormalize(naction)
         if self.relative_dims:
             action_pred = to_absolute(action_pred, obs[STATE_KEY][:, -1], self.relative_dims)
+        if self.gripper_close_threshold is not None:
+            action_pred = close_grippers(action_pred, self.gripper_dims,
+                                         self.gripper_close_threshold)
         steps = execution_slice(self.n_obs_steps, self.n_action_steps, self.n_latency_steps)
         action = action_pred[:, steps]
         self.last_timing = {

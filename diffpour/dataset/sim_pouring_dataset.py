@@ -77,9 +77,9 @@ def _perturbed_share(perturbed: Mapping[str, Any] | None, n_demonstrations: int
 def _check_perturbed(dataset_path, n_perturbed: int, settings: dict) -> None:
     """Refuses a store whose perturbed episodes are not the ones the config asks for."""
     recorded = ReplayBuffer.open(dataset_path).attrs[ATTRS_KEY].get("episode_perturbation", [])
-    found = [s for s in recorded if s is not None]
-    if len(found) != n_perturbed or any(dict(s) != settings for s in found):
-        other = sorted({str(dict(s)) for s in found if dict(s) != settings})
+    found = [dict(s) for s in recorded if s is not None]
+    other = sorted({str(s) for s in found if s != settings})
+    if len(found) != n_perturbed or other:
         raise ValueError(
             f"{dataset_path} holds {len(found)} perturbed demonstrations"
             + (f" (settings {', '.join(other)})" if other else "")

@@ -179,6 +179,16 @@ def test_the_obs_variant_is_multi_view_torque_and_pour_progress(task):
     assert compose_config(TRAIN_CONFIG, f"task={task}").task.dataset.progress is None
 
 
+def test_the_low_dim_variant_is_low_dim_ee_and_pour_progress():
+    cfg = compose_config(TRAIN_CONFIG, "+experiment=sim_low_dim", "obs=low_dim_ee_progress")
+    low_dim = compose_config(TRAIN_CONFIG, "+experiment=sim_low_dim", "obs=low_dim_ee")
+    assert list(cfg.shape_meta.obs) == [*low_dim.shape_meta.obs, PROGRESS_KEY]
+    assert cfg.task.dataset.progress is None and cfg.task.env_runner.progress is None
+    # The recipe's training-time noise stays on the inputs it names, none on the progress.
+    assert PROGRESS_KEY not in cfg.policy.obs_noise
+    assert build_policy(cfg).obs_shapes[PROGRESS_KEY] == (3,)
+
+
 # ---------------------------------------------------------------------------- rollouts
 class ExpertReplay(RecordingPolicy):
     """Executes the recorded expert's actions, chunk by chunk, and keeps what it observes."""

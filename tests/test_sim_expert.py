@@ -15,6 +15,7 @@ import pytest
 import diffpour.sim  # noqa: F401  (selects headless rendering before mujoco loads)
 from diffpour.sim.expert import SPEED_FRACTION, Phase, run_expert_episode
 from diffpour.sim.pouring_env import JOINT_SPEED_LIMITS, PouringEnv
+from diffpour.sim.scene import SceneConfig
 
 pytestmark = pytest.mark.slow  # simulated demonstrations: about a minute, the seed sweep minutes
 
@@ -114,3 +115,23 @@ def test_expert_succeeds_on_most_seeds(env):
         success, info, _ = run_expert_episode(env, seed=seed, record=False)
         outcomes[seed] = "success" if success else (info["failure_mode"], info["grains"])
     assert sum(v == "success" for v in outcomes.values()) >= 2, outcomes
+
+
+def test_the_source_is_carried_well_clear_of_the_targets_rim(demo):
+    """While the upright source is over the target before the pour, its base stays 22 mm or
+    more above the rim (version 5 kept 11-25 mm, median 20, and policies that followed it
+    a little low struck the target)."""
+    _, _, steps = demo
+    source, target = SceneConfig().source, SceneConfig().target
+    gaps = []
+    for s in steps:
+        if s["phase"] != Phase.APPROACH:
+            continue
+        obj = np.asarray(s["object_state"])
+        src_pos, src_quat, tgt_pos = obj[0:3], obj[3:7], obj[7:10]
+        upright = 1.0 - 2.0 * (src_quat[1] ** 2 + src_quat[2] ** 2) > np.cos(np.radians(20.0))
+        over = np.linalg.norm(src_pos[:2] - tgt_pos[:2]) < source.outer_radius + target.outer_radius
+        if upright and over:
+            gaps.append(src_pos[2] - (tgt_pos[2] + target.height))
+    assert gaps, "the source never came over the target"
+    assert min(gaps) >= 0.022, min(gaps)

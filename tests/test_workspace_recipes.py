@@ -17,7 +17,8 @@ def test_sim_low_dim_sees_no_camera_and_learns_absolute_targets_from_noised_moti
     cfg = _compose("+experiment=sim_low_dim")
     policy = build_policy(cfg)
     assert policy.rgb_keys == []
-    assert set(policy.obs_shapes) == {"robot_state", "joint_torque", "object_state", "ee_pose"}
+    assert set(policy.obs_shapes) == {"robot_state", "joint_torque", "object_state", "ee_pose",
+                                      "pour_progress"}
     assert policy.action_representation == "absolute"
     # the inputs that carry the motion under way are noised in training, the containers not
     assert set(policy.obs_noise) == {"robot_state", "ee_pose", "joint_torque"}

@@ -1,15 +1,15 @@
 # @package _global_
-# Low-dimensional policy in the simulator (obs=low_dim_ee: joint state, raw torque, the
-# containers' poses and each hand's pose from forward kinematics; no cameras), sized for a
-# 2-core CPU: reports/study_sim_low_dim.md lists what each setting measured
+# Low-dimensional policy in the simulator (obs=low_dim_ee_progress: joint state, raw torque,
+# the containers' poses, each hand's pose from forward kinematics and the pour's progress
+# estimated from the torques; no cameras), sized for a 2-core CPU:
+# reports/study_sim_low_dim.md lists what each setting measured
 # (reports/study_sim_low_dim_notes.md says why). Absolute joint targets and training-time
 # noise on the joint state, hand poses and torque made the grasps (rows C -> D, twice D's
-# noise: row G). 180 demonstrations, 80 of them with the left reach's commands perturbed
-# (faded out near the grasp, shoves refused), and the 45-minute budget spent on 48 epochs
-# (43 fitted on a host at 0.084 s per step) is row N: 20 right and 17 left grasps of 20, 3
-# pours, no success; with closing gripper commands executed fully closed (below) 18 left
-# grasps, 5 pours, 2 successes (seeds 2,000,000-019: 19, 5, 0). The same data for 10 epochs
-# (row L): 20 and 12; 180 plain ones: 20 and 11 (row M).
+# noise: row G). 180 demonstrations of simulator version 6, 80 of them with the left reach's
+# commands perturbed (faded out near the grasp, shoves refused), 48 epochs capped at 45
+# minutes, closing gripper commands executed fully closed: row P, 20 right and 19 left
+# grasps of 20, 11 pours, no success (seeds 2,000,000-019: 19, 19, 16 pours, 1 success).
+# Without pour_progress on version-5 data (row N): 18 left grasps, 5 pours, 2 successes.
 #
 #   python train.py +experiment=sim_low_dim
 #   python eval.py checkpoint=outputs/.../checkpoints/latest.ckpt
@@ -18,12 +18,12 @@
 # cosine schedule is sized by num_epochs, so keep the two consistent on another machine.
 defaults:
   - override /task: sim_pouring
-  - override /obs: low_dim_ee
+  - override /obs: low_dim_ee_progress
 
 exp_name: sim_low_dim
 
 task:
-  dataset_path: data/sim_pouring_low_dim_perturbed.zarr
+  dataset_path: data/sim_pouring_low_dim_v6_perturbed.zarr   # simulator version 6
   dataset:
     n_demonstrations: 180     # 100 plain (seeds 0-), then 80 perturbed (seeds 100-)
     perturbed:

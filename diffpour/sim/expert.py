@@ -29,6 +29,10 @@ from diffpour.sim.pouring_env import ARMS, JOINT_SPEED_LIMITS, PouringEnv, grasp
 
 # Fraction of the data-sheet joint speed the expert never exceeds.
 SPEED_FRACTION = 0.5
+# [m] the source's near wall kept above the target's rim while it tilts, and the extra
+# height it keeps while nearly upright (fading out by 45 degrees).
+RIM_MARGIN = 0.025
+UPRIGHT_EXTRA_MARGIN = 0.02
 
 
 class Phase(IntEnum):
@@ -93,7 +97,7 @@ class ExpertParams:
             ),
             lift_height=float(rng.uniform(0.05, 0.09)),
             lip_offset=float(rng.uniform(0.008, 0.018)),
-            lip_height_start=float(rng.uniform(0.115, 0.13)),
+            lip_height_start=float(rng.uniform(0.135, 0.15)),
             lip_height_pour=float(rng.uniform(0.012, 0.025)),
             pour_angle=math.radians(rng.uniform(115.0, 135.0)),
             pour_time=float(rng.uniform(5.0, 8.0)),
@@ -357,14 +361,18 @@ class ScriptedExpert:
         lip_offset = s_rot[:, 2] * src_geom.height + towards * src_geom.outer_radius
         target_axis = tgt_pos[:2] - towards[:2] * p.lip_offset
 
-        # Lowest lip height that keeps the source's near wall above the target's rim.
+        # Lowest lip height that keeps the source's near wall above the target's rim, with
+        # a margin that is wider while the source is nearly upright (the carry, the start of
+        # the tilt): a policy that follows these demonstrations a little low still clears
+        # the rim. From 45 degrees on, where the grains flow, the pour itself is unchanged.
         reach = tgt_geom.outer_radius + p.lip_offset + src_geom.wall + 0.005
 
         def lip_height(angle: float) -> float:
             if angle >= math.pi / 2:
                 return p.lip_height_pour
             drop = min(src_geom.height * math.cos(angle), reach / max(math.tan(angle), 1e-6))
-            return max(p.lip_height_pour, min(p.lip_height_start, drop + 0.025))
+            margin = RIM_MARGIN + UPRIGHT_EXTRA_MARGIN * max(0.0, 1.0 - angle / (math.pi / 4))
+            return max(p.lip_height_pour, min(p.lip_height_start, drop + margin))
 
         def pour_pose(angle: float, lift: float = 0.0):
             lip = np.array([target_axis[0], target_axis[1], rim_z + lip_height(angle) + lift])
@@ -372,7 +380,11 @@ class ScriptedExpert:
             self.planned_source = (lip - rot @ lip_offset, rot @ s_rot)
             return self._tcp_for_container(rel_s, *self.planned_source)
 
-        yield from self._move("left", *pour_pose(0.0), Phase.APPROACH)
+        # Carry at the lift's height until above the pour's start, then come straight down.
+        start = pour_pose(0.0)
+        above = max(0.0, lift[2] - self.planned_source[0][2])
+        yield from self._move("left", *pour_pose(0.0, above), Phase.APPROACH)
+        yield from self._move("left", *start, Phase.APPROACH)
         # Re-read the grasp (the cup may have slid a little in the fingers during the carry)
         # and settle smoothly onto the corrected pose.
         rel_s = self._relative("left", "source")

@@ -19,9 +19,9 @@ LEFT = schema.arm_joint_slice("left")
 RIGHT = schema.arm_joint_slice("right")
 
 
-def _offsets(phases, seed=0, **settings):
+def _offsets(step_phases, seed=0, **settings):
     process = CommandOffsets(CommandPerturbation(**settings), seed, DT)
-    return np.array([process.next(int(p)) for p in phases])
+    return np.array([process.next(int(p)) for p in step_phases])
 
 
 def test_only_the_reaching_arm_is_disturbed_and_its_offset_decays_after():
@@ -32,6 +32,15 @@ def test_only_the_reaching_arm_is_disturbed_and_its_offset_decays_after():
     assert np.all(np.abs(out[10:70, LEFT]).max(axis=0) > 0.005)
     # After the reach the offset decays without new draws: exp(-dt / tau) per step.
     np.testing.assert_allclose(out[71:, LEFT], out[70:-1, LEFT] * np.exp(-DT / 0.5))
+
+
+def test_the_pours_phases_disturb_the_left_arm_and_placing_the_right():
+    steps = [Phase.APPROACH] * 20 + [Phase.POUR] * 20 + [Phase.PLACE] * 20
+    out = _offsets(steps, std=0.03, fade_distance=0.0,
+                   phases=("APPROACH", "POUR", "WAIT", "UPRIGHT", "PLACE"))
+    assert np.all(out[:40, RIGHT] == 0.0) and np.all(np.abs(out[:40, LEFT]).max(axis=0) > 0.005)
+    assert np.all(np.abs(out[40:, RIGHT]).max(axis=0) > 0.005)
+    np.testing.assert_allclose(out[41:, LEFT], out[40:-1, LEFT] * np.exp(-DT / 0.5))
 
 
 def test_the_offset_has_the_requested_spread_and_follows_the_seed():
@@ -61,8 +70,8 @@ def test_the_offset_fades_as_the_hand_nears_its_grasp():
 
 
 def test_bad_perturbations_are_refused_by_name(tmp_path):
-    with pytest.raises(ValueError, match="'POUR' is not one arm's phase"):
-        CommandPerturbation(phases=("POUR",))
+    with pytest.raises(ValueError, match="'RETURN_HOME' is not one arm's phase"):
+        CommandPerturbation(phases=("RETURN_HOME",))
     with pytest.raises(ValueError, match="std must be >= 0"):
         CommandPerturbation(std=-0.1)
     with pytest.raises(ValueError, match="time_constant must be > 0"):

@@ -3,11 +3,12 @@ and the store keeps the expert's own command as the action.
 
 A policy trained only on the expert's states never sees a hand that has drifted from the
 demonstrated path, so in closed loop its errors compound. Here each arm, while it reaches
-(the phases named in ``phases``), executes ``action + offset`` with ``offset`` a slowly
-varying random walk per joint (an Ornstein-Uhlenbeck process: standard deviation ``std``
-[rad], correlation time ``time_constant`` [s]); the expert keeps planning from its own
-commands, so its recorded action leads the disturbed arm back to the demonstrated path —
-the corrective label. Outside those phases the offset decays with the same time constant.
+(or carries, pours, places: the phases named in ``phases``), executes ``action + offset``
+with ``offset`` a slowly varying random walk per joint (an Ornstein-Uhlenbeck process:
+standard deviation ``std`` [rad], correlation time ``time_constant`` [s]); the expert keeps
+planning from its own commands, so its recorded action leads the disturbed arm back to the
+demonstrated path — the corrective label. Outside those phases the offset decays with the
+same time constant.
 
 The offsets sent are stored per step as ``command_offset`` (the servo's target was
 ``action + command_offset``), and drawn from the episode's seed, so a seed replays exactly.
@@ -86,11 +87,17 @@ def steps_source_shift(steps: list[dict]) -> float:
                                      np.array([s[schema.PHASE] for s in steps]))
 
 
+# The phases not named after an arm that one arm alone moves: the left carries and pours,
+# the right sets the target down.
+_ONE_ARM_PHASES = {"APPROACH": "left", "POUR": "left", "WAIT": "left", "UPRIGHT": "left",
+                   "PLACE": "right"}
+
+
 def perturbed_arm(phase_name: str) -> str | None:
-    """The arm a phase is named after, the one it moves (``LEFT_*``, ``RIGHT_*``), None for
-    the others."""
+    """The arm a phase moves (``LEFT_*``, ``RIGHT_*``, the pour's phases: the left, ``PLACE``:
+    the right), None where both or neither move."""
     arm = phase_name.split("_", 1)[0].lower()
-    return arm if arm in schema.ARMS else None
+    return arm if arm in schema.ARMS else _ONE_ARM_PHASES.get(phase_name)
 
 
 class CommandOffsets:

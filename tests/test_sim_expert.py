@@ -135,26 +135,3 @@ def test_the_source_is_carried_well_clear_of_the_targets_rim(demo):
             gaps.append(src_pos[2] - (tgt_pos[2] + target.height))
     assert gaps, "the source never came over the target"
     assert min(gaps) >= 0.022, min(gaps)
-
-
-def test_the_source_rises_off_the_target_before_it_turns_upright(demo):
-    """After the pour the source goes straight up, still tilted, and turns back only once its
-    mouth is 120 mm or more above the target's rim (171 mm here; version 6 rose 30 mm while
-    turning, its mouth 79 mm above the rim once it had turned 10 degrees, and policies that
-    turned without the rise pressed the source's wall onto the rim)."""
-    _, _, steps = demo
-    source, target = SceneConfig().source, SceneConfig().target
-    tilts, heights = [], []
-    for s in steps:
-        if s["phase"] != Phase.UPRIGHT:
-            continue
-        obj = np.asarray(s["object_state"])
-        src_pos, (w, x, y, z), tgt_pos = obj[0:3], obj[3:7], obj[7:10]
-        axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
-        tilts.append(np.degrees(np.arccos(np.clip(axis[2], -1.0, 1.0))))
-        heights.append(src_pos[2] + source.height * axis[2] - (tgt_pos[2] + target.height))
-    tilts, heights = np.array(tilts), np.array(heights)
-    assert len(tilts) and tilts[0] > 100.0, tilts[:3]
-    turning = np.flatnonzero(tilts < tilts[0] - 10.0)
-    assert len(turning), "the source never turned upright"
-    assert heights[turning[0]] >= 0.12, heights[turning[0]]

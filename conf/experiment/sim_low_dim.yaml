@@ -23,7 +23,7 @@ defaults:
 exp_name: sim_low_dim
 
 task:
-  dataset_path: data/sim_pouring_low_dim_v7_perturbed.zarr   # simulator version 7
+  dataset_path: data/sim_pouring_low_dim_v6_perturbed.zarr   # simulator version 6
   dataset:
     n_demonstrations: 180     # 100 plain (seeds 0-), then 80 perturbed (seeds 100-)
     perturbed:

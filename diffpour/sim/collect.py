@@ -36,7 +36,7 @@ ATTRS_KEY = "sim_collection"
 TORQUE_RECORDING_KEY = "torque_recording"
 # Raised whenever a change to the simulator or the expert changes the demonstrations, so a
 # store never mixes episodes of two versions.
-SIM_VERSION = 7  # 7: the expert rises off the target before turning upright (6: a higher carry)
+SIM_VERSION = 6  # 6: the expert carries the source higher over the target's rim (5: the solver cap)
 FLOAT_KEYS = (schema.ROBOT_STATE, schema.JOINT_TORQUE, schema.EE_WRENCH, schema.ACTION,
               schema.OBJECT_STATE)
 

@@ -423,23 +423,15 @@ class ScriptedExpert:
         yield from self._wait(Phase.WAIT, p.settle_wait)
 
         # Turn upright: re-read the grasp (the cup may have slid in the fingers while
-        # pouring), rise straight up off the target until the lip is as high as it is
-        # upright, then rotate back about the lip at that height. Rising and turning at once
-        # swings the source's wall down onto the near rim when the rise lags the turn.
+        # pouring), rise off the target first, then rotate back about the lip.
         rel_s = self._relative("left", "source")
         yield from self._move("left", *pour_pose(angle), Phase.UPRIGHT)
-        top = p.lip_height_start
-
-        def turned(a: float):
-            return pour_pose(a, top - lip_height(a))
-
-        yield from self._move("left", *turned(angle), Phase.UPRIGHT)
-        # Well above the rim the turn can be brisker than the tilt was (0.5 of the pour time,
-        # not 0.7): the rise's time is saved here, and the episode stays as long.
-        n = max(1, round(0.5 * p.pour_time / self.dt))
+        n = max(1, round(0.7 * p.pour_time / self.dt))
         self.phase = Phase.UPRIGHT
         for i in range(1, n + 1):
-            self._goto_pose("left", *turned(angle * (1.0 - min_jerk(i / n))))
+            s = i / n
+            lift = 0.03 * min(1.0, 3.0 * s)
+            self._goto_pose("left", *pour_pose(angle * (1.0 - min_jerk(s)), lift))
             yield
         # Back off the target before heading home.
         s_pos, s_rot = self._container_pose("source")

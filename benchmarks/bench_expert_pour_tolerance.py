@@ -2,7 +2,7 @@
 scripted expert when its left arm's commands are disturbed while it carries and pours.
 
     python benchmarks/bench_expert_pour_tolerance.py --seeds 300-339 --std 0.01,0.02 \
-        --json reports/expert_pour_tolerance_v7.json
+        --json reports/expert_pour_tolerance.json
 
 A trained policy's chunks miss the demonstrated joint targets by about 0.02 rad; this asks
 what an error of that size does to the demonstrator itself. Each setting collects the seeds

@@ -187,6 +187,38 @@ def test_task_dataset_refuses_more_perturbed_demonstrations_than_demonstrations(
     assert not path.exists()  # refused before anything was collected
 
 
+POUR_PERTURBED = {"n_demonstrations": 1, "seed_offset": 300,
+                  "settings": {"std": 0.01, "time_constant": 0.5,
+                               "phases": ["APPROACH", "POUR", "WAIT", "UPRIGHT"]}}
+
+
+def test_task_dataset_checks_each_group_of_perturbed_demonstrations(tmp_path):
+    from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+    from diffpour.sim.collect import perturbation_settings
+
+    path = write_synthetic_pouring_dataset(tmp_path / "mixed.zarr", n_episodes=3,
+                                           episode_length=12, image_shape=(24, 32))
+    rb = ReplayBuffer.open(path, mode="a")
+    reach, pour = (perturbation_settings(g["settings"]) for g in (PERTURBED, POUR_PERTURBED))
+    rb.attrs[ATTRS_KEY] = {"sim_version": SIM_VERSION, "tried": [0, 100, 300],
+                           "episode_seeds": [0, 100, 300], "episode_fill": [{}, {}, {}],
+                           "failures": {}, "episode_perturbation": [None, reach, pour]}
+    ask = dict(n_demonstrations=3, collect_workers=1, horizon=8, n_obs_steps=3,
+               n_action_steps=6)
+    dataset = make_sim_pouring_dataset(path, SHAPE_META, perturbed=[PERTURBED, POUR_PERTURBED],
+                                       **ask)
+    assert dataset.replay_buffer.n_episodes == 3  # complete: nothing collected
+    # Both groups asked as reach perturbations: the store's pour group is named.
+    with pytest.raises(ValueError, match=r"holds 2 perturbed demonstrations \(settings "
+                                         r"\{'std': 0.01.*'POUR'.*asks for 1 with \{'std': 0.03"):
+        make_sim_pouring_dataset(path, SHAPE_META,
+                                 perturbed=[PERTURBED, {**PERTURBED, "seed_offset": 300}], **ask)
+    with pytest.raises(ValueError, match=r"found 4 over all groups"):
+        make_sim_pouring_dataset(path, SHAPE_META, perturbed=[
+            PERTURBED, {**POUR_PERTURBED, "n_demonstrations": 3}], **ask)
+    assert ReplayBuffer.open(path).n_episodes == 3
+
+
 @pytest.mark.slow
 def test_task_dataset_tops_up_with_perturbed_demonstrations_and_checks_them(store, tmp_path):
     import shutil

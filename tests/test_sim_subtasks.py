@@ -79,8 +79,22 @@ def test_success_needs_all_grains_in_target_and_arms_home():
     tracker.update(state(source=0, target=50, arm_q=HOME + 0.3))
     assert not tracker.subtasks["success"]
     tracker.update(state(source=0, target=50, arm_q=HOME + 0.01))
-    assert tracker.subtasks["success"]
-    assert tracker.failure_mode == "spillage"  # the earlier snapshot had a spilled grain
+    assert not tracker.subtasks["success"]  # the first snapshot had a spilled grain
+    assert tracker.failure_mode == "spillage"
+    clean = SubtaskTracker()
+    clean.update(state(source=0, target=50, arm_q=HOME + 0.3))
+    clean.update(state(source=0, target=50, arm_q=HOME + 0.01))
+    assert clean.subtasks["success"] and clean.failure_mode == "none"
+
+
+def test_a_collision_before_the_end_rules_success_out():
+    # A collection episode runs on past a failure: pressing the containers together on the
+    # way must not come out as a successful demonstration.
+    tracker = SubtaskTracker()
+    tracker.update(state(t=0.0, source=20, target=30, container_force=40.0))
+    tracker.update(state(t=5.0, source=0, target=50, arm_q=HOME))
+    assert tracker.failure_mode == "container_collision"
+    assert not tracker.subtasks["success"]
 
 
 def test_failure_labels_on_snapshots():

@@ -26,10 +26,10 @@ task:
   dataset_path: data/sim_pouring_low_dim_v6_perturbed.zarr   # simulator version 6
   dataset:
     n_demonstrations: 180     # 100 plain (seeds 0-), then 80 perturbed (seeds 100-)
-    perturbed:
-      n_demonstrations: 80
-      seed_offset: 100
-      settings: {std: 0.03, time_constant: 0.5}   # rad, s; the collector's fade and shove limit
+    perturbed:                # groups, collected in this order after the plain ones
+      - n_demonstrations: 80
+        seed_offset: 100
+        settings: {std: 0.03, time_constant: 0.5}   # rad, s; the collector's fade and shove limit
   env_runner:
     n_trials: 20
 

@@ -52,8 +52,9 @@ dataset:
   n_demonstrations: 100       # collected on first use (python -m diffpour.sim.collect does the same)
   collect_workers: 2
   collect_seed_offset: 0
-  # {n_demonstrations, seed_offset, settings}: that many of them perturbed demonstrations
-  # (python -m diffpour.sim.collect perturbation=SETTINGS), collected after the plain ones
+  # {n_demonstrations, seed_offset, settings}, or a list of such groups: that many of them
+  # perturbed demonstrations (python -m diffpour.sim.collect perturbation=SETTINGS),
+  # collected after the plain ones, group by group
   perturbed: null
   horizon: ${horizon}
   n_obs_steps: ${n_obs_steps}

@@ -40,49 +40,59 @@ def make_sim_pouring_dataset(
     ``shape_meta``; without camera keys the store holds no frames.
 
     ``perturbed`` (``n_demonstrations``, ``seed_offset``, ``settings``: CommandPerturbation's
-    fields) makes that many of the demonstrations perturbed ones (``diffpour.sim.perturbation``),
-    collected after the plain ones from their own seeds; a store whose perturbed episodes are
-    not those is refused, naming what it holds.
+    fields, or a list of such groups) makes that many of the demonstrations perturbed ones
+    (``diffpour.sim.perturbation``), collected after the plain ones from their own seeds, group
+    by group; a store whose perturbed episodes are not those is refused, naming what it holds.
     """
     meta = to_plain(shape_meta)
     rgb = [v["shape"] for v in meta["obs"].values() if v.get("type") == "rgb"]
     if render_size is None:
         render_size = tuple(rgb[0][1:3]) if rgb else (240, 320)
-    n_perturbed, settings = _perturbed_share(perturbed, int(n_demonstrations))
+    groups = _perturbed_groups(perturbed, int(n_demonstrations))
     env_kwargs = None if _needs_frames(dataset_path, rgb) else {"cameras": ()}
     collect = dict(output=dataset_path, n_workers=int(collect_workers),
                    render_size=tuple(int(v) for v in render_size), env_kwargs=env_kwargs)
-    collect_demonstrations(n_episodes=int(n_demonstrations) - n_perturbed,
-                           seed_offset=int(collect_seed_offset), **collect)
-    if n_perturbed:
-        collect_demonstrations(n_episodes=int(n_demonstrations),
-                               seed_offset=int(perturbed.get("seed_offset", 0)),
+    n_stored = int(n_demonstrations) - sum(n for n, _, _ in groups)
+    collect_demonstrations(n_episodes=n_stored, seed_offset=int(collect_seed_offset), **collect)
+    for n, seed_offset, settings in groups:
+        n_stored += n
+        collect_demonstrations(n_episodes=n_stored, seed_offset=seed_offset,
                                perturbation=settings, **collect)
-        _check_perturbed(dataset_path, n_perturbed, settings)
+    if groups:
+        _check_perturbed(dataset_path, groups)
     return PouringImageDataset(dataset_path=dataset_path, shape_meta=meta, **dataset_kwargs)
 
 
-def _perturbed_share(perturbed: Mapping[str, Any] | None, n_demonstrations: int
-                     ) -> tuple[int, dict | None]:
-    """How many of the demonstrations are perturbed, and with which validated settings."""
-    if not perturbed or not perturbed.get("n_demonstrations"):
-        return 0, None
-    n = int(perturbed["n_demonstrations"])
-    if not 0 < n <= n_demonstrations:
+def _perturbed_groups(perturbed: Mapping[str, Any] | list | None, n_demonstrations: int
+                      ) -> list[tuple[int, int, dict]]:
+    """The perturbed groups asked for, in collection order: (how many, seed_offset,
+    validated settings) each."""
+    perturbed = to_plain(perturbed) if perturbed else []
+    groups = []
+    for group in [perturbed] if isinstance(perturbed, Mapping) else perturbed:
+        if group.get("n_demonstrations"):
+            groups.append((int(group["n_demonstrations"]), int(group.get("seed_offset", 0)),
+                           perturbation_settings(group.get("settings") or {})))
+    total = sum(n for n, _, _ in groups)
+    if groups and not (min(n for n, _, _ in groups) > 0 and total <= n_demonstrations):
         raise ValueError(f"task.dataset.perturbed.n_demonstrations must be between 1 and "
-                         f"task.dataset.n_demonstrations ({n_demonstrations}), found {n}")
-    return n, perturbation_settings(to_plain(perturbed.get("settings") or {}))
+                         f"task.dataset.n_demonstrations ({n_demonstrations}), found {total}"
+                         + (" over all groups" if len(groups) > 1 else ""))
+    return groups
 
 
-def _check_perturbed(dataset_path, n_perturbed: int, settings: dict) -> None:
+def _check_perturbed(dataset_path, groups: list[tuple[int, int, dict]]) -> None:
     """Refuses a store whose perturbed episodes are not the ones the config asks for."""
     recorded = ReplayBuffer.open(dataset_path).attrs[ATTRS_KEY].get("episode_perturbation", [])
     found = [dict(s) for s in recorded if s is not None]
-    other = sorted({str(s) for s in found if s != settings})
-    if len(found) != n_perturbed or other:
+    asked = [settings for _, _, settings in groups]
+    other = sorted({str(s) for s in found if s not in asked})
+    wrong_counts = any(sum(n for n, _, s in groups if s == settings) != found.count(settings)
+                       for settings in asked)
+    if other or wrong_counts:
+        wanted = "; ".join(f"{n} with {settings}" for n, _, settings in groups)
         raise ValueError(
             f"{dataset_path} holds {len(found)} perturbed demonstrations"
             + (f" (settings {', '.join(other)})" if other else "")
-            + f"; the config asks for {n_perturbed} with {settings}: give the task a new "
-            "dataset_path"
+            + f"; the config asks for {wanted}: give the task a new dataset_path"
         )

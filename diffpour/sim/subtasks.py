@@ -3,7 +3,7 @@
 Subtasks, in task order: ``right_grasp`` (the empty target is held by the right gripper),
 ``left_grasp`` (the filled source is held by the left gripper), ``start_pouring`` (a stable
 tilted pose with the source's mouth above the target), ``success`` (every grain in the target,
-none spilled, both arms back at home). Each flag latches once reached.
+none spilled, both arms back at home, no failure before). Each flag latches once reached.
 
 Failure labels: ``grasp_failure`` (a held container was lost, or a gripper closed on
 nothing), ``stagnation`` (neither arm moved and no grain reached the target for a set time),
@@ -114,7 +114,9 @@ class SubtaskTracker:
             self._pour_since = None
         all_in = s.grains.target >= th.success_fraction * s.n_grains
         at_home = np.max(np.abs(s.arm_q - s.home_q)) < th.home_tolerance
-        if all_in and s.grains.spilled == 0 and at_home:
+        # A failure earlier in the episode (a collision, a drop) rules success out, also where
+        # the episode runs on past it, as a collection episode does.
+        if all_in and s.grains.spilled == 0 and at_home and not self.failed:
             self.subtasks["success"] = True
 
     def _update_grasp_failure(self, s: SceneState) -> bool:

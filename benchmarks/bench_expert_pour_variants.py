@@ -1,0 +1,141 @@
+"""Which change to the demonstrated pour would tolerate a policy-sized command error: the
+scripted expert's success under command noise in its carry and pour, for what-if variants of
+its pour geometry and of the grains.
+
+    python benchmarks/bench_expert_pour_variants.py --variants base,rim15,lip_centred \
+        --seeds 300-339 --std 0.01 --json reports/expert_pour_variants.json
+
+Each variant patches the expert (``diffpour.sim.expert``: a module constant, or a style
+parameter's sampling range, mapped linearly so every seed keeps its draw's place in the
+range) or the grains' contact model in the worker processes only; the library is left as
+it is. Every seed runs once with an Ornstein-Uhlenbeck offset on the left arm's commands
+while it carries and pours (``diffpour.sim.perturbation``); the success test is the
+collector's (every grain in the target, none spilled, both arms home, no failure before).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import multiprocessing as mp
+import time
+from collections import Counter
+
+# The expert's sampling ranges that a variant may replace (diffpour.sim.expert.ExpertParams).
+RANGES = {"lip_offset": (0.008, 0.018), "lip_height_pour": (0.012, 0.025)}
+
+VARIANTS = {
+    "base": {},
+    # The source's near wall 15 mm above the rim while it tilts (25 mm).
+    "rim15": {"consts": {"RIM_MARGIN": 0.015}},
+    # The lip over the target's axis (8-18 mm towards the source).
+    "lip_centred": {"params": {"lip_offset": (-0.004, 0.004)}},
+    # The lip further towards the source.
+    "lip_near": {"params": {"lip_offset": (0.018, 0.028)}},
+    # The lip lower once tilted past 90 degrees (12-25 mm above the rim).
+    "lip_low": {"params": {"lip_height_pour": (0.006, 0.014)}},
+    # Grains that resist rolling, as elongated rice does (spheres roll freely with condim 3).
+    "grains_roll_resist": {"grains": {"condim": 6, "friction": (0.5, 0.005, 0.001)}},
+}
+
+
+def _patch_params(ranges: dict) -> None:
+    from diffpour.sim import expert
+
+    sample = expert.ExpertParams.sample.__func__
+
+    def patched(cls, rng):
+        params = sample(cls, rng)
+        moved = {}
+        for name, (lo, hi) in ranges.items():
+            old_lo, old_hi = RANGES[name]
+            u = (getattr(params, name) - old_lo) / (old_hi - old_lo)
+            moved[name] = lo + u * (hi - lo)
+        return dataclasses.replace(params, **moved)
+
+    expert.ExpertParams.sample = classmethod(patched)
+
+
+def _patch_grains(contact: dict) -> None:
+    from diffpour.sim import pouring_env, scene
+
+    def build_model(cfg=None):
+        spec = scene.build_spec(cfg)
+        for i in range((cfg or scene.SceneConfig()).n_grains_max):
+            geom = spec.geom(f"grain{i}")
+            geom.condim = contact["condim"]
+            geom.friction = list(contact["friction"])
+        return spec.compile()
+
+    pouring_env.build_model = build_model
+
+
+def _init(variant: dict, perturbation: dict) -> None:
+    global _env, _perturbation
+    from diffpour.sim import expert
+    from diffpour.sim.perturbation import CommandPerturbation
+    from diffpour.sim.pouring_env import PouringEnv
+
+    for name, value in variant.get("consts", {}).items():
+        setattr(expert, name, value)
+    if "params" in variant:
+        _patch_params(variant["params"])
+    if "grains" in variant:
+        _patch_grains(variant["grains"])
+    _env = PouringEnv(cameras=[])
+    _perturbation = CommandPerturbation(**perturbation)
+
+
+def _run(seed: int) -> tuple[int, bool, str, int]:
+    from diffpour.sim.expert import run_expert_episode
+
+    success, info, _ = run_expert_episode(_env, seed=seed, perturbation=_perturbation,
+                                          record=False)
+    return seed, bool(success), info["failure_mode"], int(info["grains"]["spilled"])
+
+
+def run_variant(name: str, seeds: range, perturbation: dict, workers: int) -> dict:
+    start = time.perf_counter()
+    with mp.get_context("spawn").Pool(workers, initializer=_init,
+                                      initargs=(VARIANTS[name], perturbation)) as pool:
+        results = pool.map(_run, seeds, chunksize=1)
+    failed = [r for r in results if not r[1]]
+    return {"variant": name, "patch": VARIANTS[name], "seeds": len(results),
+            "succeeded": len(results) - len(failed),
+            "failure_modes": dict(Counter(r[2] for r in failed)),
+            "failed_seeds": [r[0] for r in failed],
+            "seconds": round(time.perf_counter() - start, 1)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated: "
+                        + ", ".join(VARIANTS))
+    parser.add_argument("--seeds", default="300-339", help="first-last, inclusive")
+    parser.add_argument("--std", type=float, default=0.01, help="[rad]")
+    parser.add_argument("--time-constant", type=float, default=0.5)
+    parser.add_argument("--phases", default="APPROACH,POUR,WAIT,UPRIGHT")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    names = args.variants.split(",")
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
+    first, last = (int(v) for v in args.seeds.split("-"))
+    perturbation = {"std": args.std, "time_constant": args.time_constant,
+                    "phases": args.phases.split(",")}
+    report = {"seeds": args.seeds, "perturbation": perturbation, "variants": []}
+    for name in names:
+        row = run_variant(name, range(first, last + 1), perturbation, args.workers)
+        print(f"{name}: {row['succeeded']} of {row['seeds']} succeeded, failures "
+              f"{row['failure_modes'] or 'none'} ({row['seconds']} s)", flush=True)
+        report["variants"].append(row)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

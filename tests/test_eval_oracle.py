@@ -274,6 +274,7 @@ def test_oracle_through_the_runner_replays_the_demonstration(demo, direct, tmp_p
         assert grasp["axis_distance_at_close"] < 0.01, (arm, grasp)
         assert grasp["shift_at_close"] < 0.01, (arm, grasp)
     assert trial["grasp"]["right"]["close_step"] < trial["grasp"]["left"]["close_step"]
+    assert trial["failure"] is None  # the demonstration fired no failure label
     # What the runner shows the policy at t is the training window of t (recorded obs,
     # first frame repeated before the episode), images as the policy normalizes them.
     normalizer = oracle.dataset.get_normalizer()

@@ -103,6 +103,17 @@ def test_grains_start_in_the_source_and_are_conserved(env):
     assert g["spilled"] == 3 and g["source"] == g["total"] - 3
 
 
+def test_info_gives_the_sources_pose_against_the_targets_rim(env):
+    env.reset(seed=5)
+    pose = env.info()["pour_pose"]
+    scene = env.config.scene
+    # Both cups stand upright on the table at the start, apart.
+    assert pose["tilt_deg"] < 2.0
+    assert abs(pose["mouth_above_rim"] - (scene.source.height - scene.target.height)) < 0.005
+    src, tgt = env.container_pose("source")[0], env.container_pose("target")[0]
+    assert abs(pose["mouth_axis_distance"] - np.linalg.norm(src[:2] - tgt[:2])) < 0.005
+
+
 def test_torque_noise_and_filter_are_configurable():
     quiet = PouringEnv(cameras=(), n_grains=(10, 10), torque_noise_std=0.0)
     noisy = PouringEnv(cameras=(), n_grains=(10, 10), torque_noise_std=2.0,

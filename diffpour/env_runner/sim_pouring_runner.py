@@ -55,6 +55,8 @@ from diffpour.dataset.progress_obs import (
 )
 from diffpour.env_runner.base_runner import BaseRunner
 from diffpour.env_runner.env_workers import EnvWorkerPool
+from diffpour.env_runner.failure_diagnostics import FailureTrace
+from diffpour.env_runner.failure_diagnostics import summarize as summarize_failures
 from diffpour.env_runner.grasp_diagnostics import GraspTrace
 from diffpour.env_runner.grasp_diagnostics import summarize as summarize_grasps
 from diffpour.safety.action_safety import ActionSafetyConfig, ActionSafetyFilter, combine_reports
@@ -83,6 +85,7 @@ class _Trial:
     last_info: dict[str, Any] = field(default_factory=dict)
     last_target: np.ndarray | None = None
     grasp: GraspTrace = field(default_factory=GraspTrace)
+    failure: FailureTrace = field(default_factory=FailureTrace)
     safety: ActionSafetyFilter | None = None
 
 
@@ -230,6 +233,7 @@ class SimPouringRunner(BaseRunner):
             "inference_latency_s": trial.latencies_s,
             "grains": info.get("grains", {}),
             "grasp": trial.grasp.as_dict(),
+            "failure": trial.failure.as_dict(),
             **({"safety": trial.safety.report()} if trial.safety is not None else {}),
         }
 
@@ -286,6 +290,7 @@ class SimPouringRunner(BaseRunner):
                     stepped = zip(report.observations, report.infos, strict=True)
                     for k, (o, info) in enumerate(stepped):
                         trial.grasp.update(trial.steps + k, o["robot_state"][GRIPPERS], info)
+                        trial.failure.update(trial.steps + k, info)
                     trial.steps += len(report.observations)
                     # Each step with the action executed before it (a trial that ends stops
                     # its chunk early).
@@ -329,6 +334,7 @@ class SimPouringRunner(BaseRunner):
             "subtask_counts": counts,
             "failure_modes": failure_mode_counts(results),
             "grasp": summarize_grasps(r["grasp"] for r in results),
+            "failure_stages": summarize_failures(r["failure"] for r in results),
             **({"safety": safety} if safety else {}),
             "metrics": log,
             "trials": results,

@@ -500,6 +500,13 @@ class PouringEnv:
             "holds": {"left": s.left_holds_source, "right": s.right_holds_target},
             "container_force": s.container_force,
             "approach": self.approach_state(),
+            "pour_pose": {
+                "tilt_deg": math.degrees(s.source_tilt),
+                # the source's mouth centre against the target's rim centre [m]
+                "mouth_above_rim": float(s.source_mouth[2] - s.target_mouth[2]),
+                "mouth_axis_distance": float(np.linalg.norm(s.source_mouth[:2]
+                                                            - s.target_mouth[:2])),
+            },
         }
 
     def approach_state(self) -> dict:

@@ -1,0 +1,39 @@
+"""FailureTrace: the scene at the step a rollout's first failure label fired."""
+
+from diffpour.env_runner.failure_diagnostics import FailureTrace, summarize
+
+
+def info(mode="none", tilt=0.0, source=50, target=0, above=0.05, axis=0.02, force=0.0):
+    return {"failure_mode": mode, "container_force": force,
+            "grains": {"source": source, "target": target, "flight": 0, "spilled": 0},
+            "pour_pose": {"tilt_deg": tilt, "mouth_above_rim": above,
+                          "mouth_axis_distance": axis}}
+
+
+def test_the_first_failure_is_kept_with_its_stage():
+    carry = FailureTrace()
+    carry.update(0, info(tilt=3.0))
+    carry.update(1, info("container_collision", tilt=4.0, above=0.004, force=25.0))
+    carry.update(2, info("spillage", tilt=90.0))  # later labels do not replace it
+    record = carry.as_dict()
+    assert record["step"] == 1 and record["failure_mode"] == "container_collision"
+    assert record["stage"] == "before_tilt" and record["container_force"] == 25.0
+    assert record["max_tilt_deg_before"] == 3.0 and record["mouth_above_rim"] == 0.004
+
+    pour = FailureTrace()
+    pour.update(0, info(tilt=80.0, source=40, target=10))
+    pour.update(1, info("spillage", tilt=20.0, source=39, target=10))  # turned back, not empty
+    assert pour.as_dict()["stage"] == "pouring"
+
+    after = FailureTrace()
+    after.update(0, info(tilt=120.0, source=0, target=50))
+    after.update(1, info("container_collision", tilt=60.0, source=0, target=50))
+    assert after.as_dict()["stage"] == "emptied"
+    assert after.as_dict()["max_tilt_deg_before"] == 120.0
+
+    clean = FailureTrace()
+    clean.update(0, info(tilt=100.0))
+    assert clean.as_dict() is None
+    assert summarize([carry.as_dict(), pour.as_dict(), after.as_dict(), None]) == {
+        "container_collision/before_tilt": 1, "container_collision/emptied": 1,
+        "spillage/pouring": 1}

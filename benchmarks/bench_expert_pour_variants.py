@@ -7,10 +7,11 @@ its pour geometry and of the grains.
 
 Each variant patches the expert (``diffpour.sim.expert``: a module constant, or a style
 parameter's sampling range, mapped linearly so every seed keeps its draw's place in the
-range) or the grains' contact model in the worker processes only; the library is left as
-it is. Every seed runs once with an Ornstein-Uhlenbeck offset on the left arm's commands
-while it carries and pours (``diffpour.sim.perturbation``); the success test is the
-collector's (every grain in the target, none spilled, both arms home, no failure before).
+range) or the grains' contact model in the worker processes only, or sets the environment's
+own options (``PouringEnvConfig``); the library is left as it is. Every seed runs once with
+an Ornstein-Uhlenbeck offset on the left arm's commands while it carries and pours
+(``diffpour.sim.perturbation``); the success test is the collector's (every grain in the
+target, none spilled, both arms home, no failure before).
 """
 
 from __future__ import annotations
@@ -37,6 +38,9 @@ VARIANTS = {
     "lip_low": {"params": {"lip_height_pour": (0.006, 0.014)}},
     # Grains that resist rolling, as elongated rice does (spheres roll freely with condim 3).
     "grains_roll_resist": {"grains": {"condim": 6, "friction": (0.5, 0.005, 0.001)}},
+    # Finer grains (7 mm across instead of 10), as many as fill the same volume.
+    "grains_small": {"env": {"scene": {"grain_radius": 0.0035, "n_grains_max": 330},
+                             "n_grains": (204, 320)}},
 }
 
 
@@ -83,7 +87,7 @@ def _init(variant: dict, perturbation: dict) -> None:
         _patch_params(variant["params"])
     if "grains" in variant:
         _patch_grains(variant["grains"])
-    _env = PouringEnv(cameras=[])
+    _env = PouringEnv(cameras=[], **variant.get("env", {}))
     _perturbation = CommandPerturbation(**perturbation)
 
 

@@ -29,9 +29,6 @@ from collections import Counter
 
 from diffpour.sim.collect import SIM_VERSION
 
-# The expert's sampling ranges that a variant may replace (diffpour.sim.expert.ExpertParams).
-RANGES = {"lip_offset": (0.008, 0.018), "lip_height_pour": (0.012, 0.025)}
-
 VARIANTS = {
     "base": {},
     # The source's near wall 15 mm above the rim while it tilts (25 mm).
@@ -53,13 +50,16 @@ VARIANTS = {
 def _patch_params(ranges: dict) -> None:
     from diffpour.sim import expert
 
+    # The expert's own ranges of the style parameters a variant may replace.
+    own = {"lip_offset": expert.LIP_OFFSET_RANGE,
+           "lip_height_pour": expert.LIP_HEIGHT_POUR_RANGE}
     sample = expert.ExpertParams.sample.__func__
 
     def patched(cls, rng):
         params = sample(cls, rng)
         moved = {}
         for name, (lo, hi) in ranges.items():
-            old_lo, old_hi = RANGES[name]
+            old_lo, old_hi = own[name]
             u = (getattr(params, name) - old_lo) / (old_hi - old_lo)
             moved[name] = lo + u * (hi - lo)
         return dataclasses.replace(params, **moved)
@@ -98,13 +98,12 @@ def _init(variant: dict, perturbation: dict) -> None:
 
 
 def _run(seed: int) -> tuple[int, bool, str, int]:
+    from diffpour.sim.collect import shoved_the_source
     from diffpour.sim.expert import run_expert_episode
-    from diffpour.sim.perturbation import steps_source_shift
 
     success, info, steps = run_expert_episode(_env, seed=seed, perturbation=_perturbation)
     mode = info["failure_mode"]
-    limit = _perturbation.max_source_shift
-    if success and limit is not None and steps_source_shift(steps) > limit:
+    if success and shoved_the_source(steps, _perturbation):
         success, mode = False, "source_pushed"
     return seed, bool(success), mode, int(info["grains"]["spilled"])
 

@@ -66,7 +66,7 @@ def _init_worker(env_kwargs: dict, perturbation: dict | None = None) -> None:
     _worker_perturbation = None if perturbation is None else CommandPerturbation(**perturbation)
 
 
-def _shoved_the_source(steps: list[dict], perturbation) -> bool:
+def shoved_the_source(steps: list[dict], perturbation) -> bool:
     """Whether a perturbed demonstration moved the source further than its settings allow
     before the left grasp."""
     if perturbation is None or perturbation.max_source_shift is None:
@@ -82,7 +82,7 @@ def _run_seed(seed: int) -> dict[str, Any]:
     env = _worker_env
     success, info, steps = run_expert_episode(env, seed=seed, perturbation=_worker_perturbation)
     failure_mode = info["failure_mode"] if not success else "none"
-    if success and _shoved_the_source(steps, _worker_perturbation):
+    if success and shoved_the_source(steps, _worker_perturbation):
         success, failure_mode = False, "source_pushed"
     result = {
         "seed": seed,

@@ -33,6 +33,10 @@ SPEED_FRACTION = 0.5
 # height it keeps while nearly upright (fading out by 45 degrees).
 RIM_MARGIN = 0.025
 UPRIGHT_EXTRA_MARGIN = 0.02
+# [m] where a seed's lip goes over the target (ExpertParams.lip_offset, lip_height_pour),
+# named so that what-if studies (benchmarks/bench_expert_pour_tolerance.py) read them.
+LIP_OFFSET_RANGE = (0.008, 0.018)
+LIP_HEIGHT_POUR_RANGE = (0.012, 0.025)
 
 
 class Phase(IntEnum):
@@ -96,9 +100,9 @@ class ExpertParams:
                 float(rng.uniform(0.10, 0.15)),
             ),
             lift_height=float(rng.uniform(0.05, 0.09)),
-            lip_offset=float(rng.uniform(0.008, 0.018)),
+            lip_offset=float(rng.uniform(*LIP_OFFSET_RANGE)),
             lip_height_start=float(rng.uniform(0.135, 0.15)),
-            lip_height_pour=float(rng.uniform(0.012, 0.025)),
+            lip_height_pour=float(rng.uniform(*LIP_HEIGHT_POUR_RANGE)),
             pour_angle=math.radians(rng.uniform(115.0, 135.0)),
             pour_time=float(rng.uniform(5.0, 8.0)),
             settle_wait=float(rng.uniform(0.5, 1.5)),

@@ -136,6 +136,24 @@ def test_collection_refuses_to_mix_simulator_versions(store, tmp_path):
     assert ReplayBuffer.open(old).n_episodes == before
 
 
+def test_a_complete_store_of_another_simulator_version_is_refused_unchanged(tmp_path):
+    from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
+
+    path = write_synthetic_pouring_dataset(tmp_path / "old.zarr", n_episodes=2,
+                                           episode_length=12, image_shape=(24, 32))
+    rb = ReplayBuffer.open(path, mode="a")
+    old = {"sim_version": SIM_VERSION - 1, "tried": [0, 1], "episode_seeds": [0, 1],
+           "episode_fill": [{}, {}], "failures": {}}
+    rb.attrs[ATTRS_KEY] = old
+    # nothing is missing, yet training on it would mean evaluating in a simulator it does
+    # not match
+    with pytest.raises(ValueError, match=f"2 demonstrations of simulator version "
+                                         f"{SIM_VERSION - 1}, this is version {SIM_VERSION}"):
+        collect_demonstrations(path, n_episodes=2, render_size=(24, 32), progress=False)
+    assert ReplayBuffer.open(path).n_episodes == 2
+    assert ReplayBuffer.open(path).attrs[ATTRS_KEY] == old
+
+
 def test_collection_refuses_to_append_to_a_store_it_did_not_collect(tmp_path):
     from diffpour.dataset.synthetic import write_synthetic_pouring_dataset
 

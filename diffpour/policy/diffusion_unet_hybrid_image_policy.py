@@ -40,6 +40,7 @@ from diffpour.common import batch_shard
 from diffpour.model.common.action_representation import (
     STATE_KEY,
     check_action_representation,
+    joint_dims_of,
     to_absolute,
     to_relative,
 )
@@ -85,15 +86,10 @@ def _check_gripper_close(threshold: float | None, shape_meta: Mapping
     threshold = float(threshold)
     if not 0.0 < threshold < 1.0:
         raise ValueError(f"policy: gripper_close_threshold must be in (0, 1), found {threshold}")
-    action = shape_meta["action"]
-    dim, joint_dims = int(action["shape"][0]), action.get("joint_dims")
-    if joint_dims is None or not 0 < int(joint_dims) < dim:
-        raise ValueError(
-            "policy: gripper_close_threshold needs shape_meta.action.joint_dims (the leading "
-            f"joint dims; the grippers follow them) below the action dim {dim}, found "
-            f"{joint_dims!r}"
-        )
-    return threshold, slice(int(joint_dims), dim)
+    dim = int(shape_meta["action"]["shape"][0])
+    # the grippers follow the joints, so at least one dim must be left for them
+    joint_dims = joint_dims_of(shape_meta, dim - 1, "policy: gripper_close_threshold")
+    return threshold, slice(joint_dims, dim)
 
 
 class DiffusionUnetHybridImagePolicy(BaseImagePolicy):

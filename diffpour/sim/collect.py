@@ -211,6 +211,15 @@ def collect_demonstrations(
     state["episode_perturbation"] = state["episode_perturbation"][: rb.n_episodes]
     missing = max(0, n_episodes - rb.n_episodes)
     summary = {"output": str(output), "added": 0, "failed": 0, "failure_modes": {}}
+    found_version = state.get("sim_version", 1)
+    if rb.n_episodes > 0 and ATTRS_KEY in rb.attrs and found_version != SIM_VERSION:
+        # Checked on a complete store too: a policy trained on another version's
+        # demonstrations would be evaluated in a simulator they no longer match.
+        raise ValueError(
+            f"collect: {output} holds {rb.n_episodes} demonstrations of simulator version "
+            f"{found_version}, this is version {SIM_VERSION}; collect into a new path (or "
+            "delete the old store) rather than using or mixing the two."
+        )
     if missing == 0:
         summary["episodes"] = rb.n_episodes
         return summary
@@ -220,13 +229,6 @@ def collect_demonstrations(
             f"collect: {output} holds {rb.n_episodes} episodes that the simulator did not "
             f"collect (no '{ATTRS_KEY}' attribute); it needs {n_episodes}. For recorded data "
             "use task=kuka_pouring, or give the simulated task a new dataset_path."
-        )
-    found_version = state.get("sim_version", 1)
-    if rb.n_episodes > 0 and found_version != SIM_VERSION:
-        raise ValueError(
-            f"collect: {output} holds {rb.n_episodes} demonstrations of simulator version "
-            f"{found_version}, this is version {SIM_VERSION}; collect into a new path (or "
-            "delete the old store) rather than mixing the two."
         )
     recorded = rb.attrs.get(TORQUE_RECORDING_KEY)
     if rb.n_episodes > 0 and recorded is not None and dict(recorded) != torque_recording(

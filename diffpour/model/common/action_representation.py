@@ -41,12 +41,18 @@ def check_action_representation(representation: str, shape_meta: Mapping, where:
         )
     action_dim = int(shape_meta["action"]["shape"][0])
     state_dim = int(obs[STATE_KEY]["shape"][0])
+    return joint_dims_of(shape_meta, min(action_dim, state_dim),
+                         f"{where}action_representation='relative'")
+
+
+def joint_dims_of(shape_meta: Mapping, most: int, needed_by: str) -> int:
+    """``shape_meta.action.joint_dims``, the number of leading action dims that are joint
+    positions, checked to lie in [1, ``most``]; ``needed_by`` names what asks for it."""
     joint_dims = shape_meta["action"].get("joint_dims")
-    if joint_dims is None or not 0 < int(joint_dims) <= min(action_dim, state_dim):
+    if joint_dims is None or not 0 < int(joint_dims) <= most:
         raise ValueError(
-            f"{where}action_representation='relative' needs shape_meta.action.joint_dims, "
-            f"the number of leading action dims that are joint positions (in [1, "
-            f"{min(action_dim, state_dim)}]), found {joint_dims!r}"
+            f"{needed_by} needs shape_meta.action.joint_dims, the number of leading action "
+            f"dims that are joint positions (in [1, {most}]), found {joint_dims!r}"
         )
     return int(joint_dims)
 

@@ -101,6 +101,24 @@ def test_the_dataset_computes_it_episode_by_episode_and_keeps_it(demo, tmp_path,
                                   expected[steps[-1]])
 
 
+@pytest.mark.slow
+def test_worker_processes_compute_the_same_values_and_keep_each(demo, tmp_path):
+    episode, values = demo
+    later = first_steps(episode, LATER)
+    arrays = {key: np.concatenate([episode[key], later[key]])
+              for key in progress_cache.EPISODE_KEYS}
+    ends = np.array([len(values), len(values) + len(values) - LATER])
+    here = progress_cache.store_progress(arrays, ends, ProgressConfig())
+    cache = tmp_path / "cache"
+    pooled = progress_cache.store_progress(arrays, ends, ProgressConfig(), cache_dir=cache,
+                                           n_workers=2)
+    np.testing.assert_array_equal(pooled, here)
+    np.testing.assert_array_equal(here[: len(values)], values)
+    assert len(list(cache.glob("*.npy"))) == 2
+    with pytest.raises(ValueError, match="n_workers must be >= 1, found 0"):
+        progress_cache.store_progress(arrays, ends, ProgressConfig(), n_workers=0)
+
+
 def test_the_settings_follow_what_the_store_records_and_a_contradiction_is_named(tmp_path):
     rng = np.random.default_rng(0)
     steps = {"robot_state": rng.uniform(-1, 1, (6, 16)).astype(np.float32),

@@ -57,6 +57,7 @@ dataset:
   action_representation: ${action_representation}
   progress: ${oc.select:obs.progress,null}  # pour_progress settings (an obs variant's)
   progress_cache_dir: data/cache/pour_progress  # its values per episode, computed once
+  progress_workers: 2           # processes that compute the episodes not kept yet
   tool: ${task.tool}
 
 # Real data has no simulator: nothing to roll out during training.

@@ -69,6 +69,7 @@ dataset:
   action_representation: ${action_representation}
   progress: ${oc.select:obs.progress,null}  # pour_progress settings (an obs variant's)
   progress_cache_dir: data/cache/pour_progress  # its values per episode, computed once
+  progress_workers: 2           # processes that compute the episodes not kept yet
 
 # Closed-loop rollouts in the simulator on fixed evaluation seeds (disjoint from the
 # collection seeds), scored with the thesis's subtasks. A trial ends at success, at its first

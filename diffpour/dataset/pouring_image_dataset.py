@@ -48,7 +48,8 @@ class PouringImageDataset(BaseImageDataset):
     simulated store's ``torque_recording``, the containers' masses) stands in for the
     defaults, and a setting that contradicts it is refused. It is computed episode by
     episode; ``progress_cache_dir`` keeps each episode's values there, so that loading the
-    store again does not compute them again (:mod:`diffpour.dataset.progress_cache`).
+    store again does not compute them again (:mod:`diffpour.dataset.progress_cache`), and
+    ``progress_workers`` processes compute the episodes not kept yet.
 
     ``obs_adapter`` (:class:`~diffpour.dataset.obs_adapter.ObservationAdapter`) turns the
     stored steps into the policy's observations; the rollouts and the policy server use the
@@ -73,6 +74,7 @@ class PouringImageDataset(BaseImageDataset):
         tool: Mapping[str, Any] | None = None,
         progress: Mapping[str, Any] | None = None,
         progress_cache_dir: str | os.PathLike | None = None,
+        progress_workers: int = 1,
     ):
         super().__init__()
         if rgb_dtype not in RGB_DTYPES:
@@ -140,7 +142,8 @@ class PouringImageDataset(BaseImageDataset):
                 raw[PROGRESS_KEY] = store_progress(
                     {**raw, "action": self._low_dim["action"]}, self.replay_buffer.episode_ends,
                     adapter.progress_config, adapter.progress_model,
-                    model_settings=adapter.tool, cache_dir=progress_cache_dir)
+                    model_settings=adapter.tool, cache_dir=progress_cache_dir,
+                    n_workers=progress_workers)
             # Every step at once: the derived keys and the torque the policy observes.
             observed = self.obs_adapter.observe(raw)
             self._low_dim.update({k: observed[k] for k in self.low_dim_keys})

@@ -14,8 +14,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing as mp
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from concurrent.futures import ProcessPoolExecutor
+from itertools import repeat
 from pathlib import Path
 from typing import Any
 
@@ -62,22 +65,25 @@ def _cached(path: Path, n_steps: int) -> np.ndarray | None:
 def store_progress(arrays: Mapping[str, np.ndarray], episode_ends: np.ndarray,
                    cfg: ProgressConfig, model: DualArmModel | None = None,
                    model_settings: Mapping[str, Any] | None = None,
-                   cache_dir: str | os.PathLike | None = None) -> np.ndarray:
+                   cache_dir: str | os.PathLike | None = None, n_workers: int = 1) -> np.ndarray:
     """(N, 3) for the N steps of ``arrays`` (``robot_state``, ``joint_torque``, ``action``),
     episode by episode as ``episode_ends`` (exclusive ends) cuts them.
 
     ``model_settings``: plain values that describe ``model`` (the tools on its flanges), for
-    the names of the files kept in ``cache_dir`` (None: nothing kept)."""
+    the names of the files kept in ``cache_dir`` (None: nothing kept). ``n_workers`` > 1
+    computes the episodes not kept yet in that many processes; each is kept as it arrives."""
     missing = [key for key in EPISODE_KEYS if key not in arrays]
     if missing:
         raise ValueError(f"{PROGRESS_KEY} is computed from {list(EPISODE_KEYS)}; missing "
                          f"{missing}")
+    if int(n_workers) < 1:
+        raise ValueError(f"{PROGRESS_KEY}: n_workers must be >= 1, found {n_workers}")
     ends = np.asarray(episode_ends, dtype=np.int64)
     out = np.empty((int(ends[-1]) if len(ends) else 0, *PROGRESS_SHAPE), dtype=np.float32)
     settings = {"progress": cfg.to_dict(), "model": to_plain(model_settings)}
     starts = np.concatenate([[0], ends])[:-1]
-    for start, end in tqdm(zip(starts, ends, strict=True), total=len(ends), desc=PROGRESS_KEY,
-                           unit="episode", leave=False):
+    todo = []  # (start, end, episode, cache file) of the episodes not kept yet
+    for start, end in zip(starts, ends, strict=True):
         episode = {key: arrays[key][start:end] for key in (*EPISODE_KEYS, COMMAND_OFFSET)
                    if key in arrays}
         path = None
@@ -87,8 +93,26 @@ def store_progress(arrays: Mapping[str, np.ndarray], episode_ends: np.ndarray,
             if values is not None:
                 out[start:end] = values
                 continue
-        out[start:end] = values = episode_progress(episode, cfg, model)
+        todo.append((start, end, episode, path))
+    bar = tqdm(total=len(todo), desc=PROGRESS_KEY, unit="episode", leave=False)
+    for (start, end, _, path), values in zip(
+            todo, _computed([t[2] for t in todo], cfg, model, int(n_workers)), strict=True):
+        out[start:end] = values
         if path is not None:
             with atomic_open(path, "wb") as f:
                 np.save(f, values)
+        bar.update(1)
+    bar.close()
     return out
+
+
+def _computed(episodes: list[dict], cfg: ProgressConfig, model: DualArmModel | None,
+              n_workers: int) -> Iterator[np.ndarray]:
+    """Each episode's values, in order: here, or in ``n_workers`` processes."""
+    n_workers = min(n_workers, len(episodes))
+    if n_workers <= 1:
+        yield from (episode_progress(episode, cfg, model) for episode in episodes)
+        return
+    # spawn, as the collector: a forked process would inherit the trainer's torch threads
+    with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn")) as pool:
+        yield from pool.map(episode_progress, episodes, repeat(cfg), repeat(model))

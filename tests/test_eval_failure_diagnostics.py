@@ -3,8 +3,9 @@
 from diffpour.env_runner.failure_diagnostics import FailureTrace, summarize
 
 
-def info(mode="none", tilt=0.0, source=50, target=0, above=0.05, axis=0.02, force=0.0):
-    return {"failure_mode": mode, "container_force": force,
+def info(mode="none", tilt=0.0, source=50, target=0, above=0.05, axis=0.02, force=0.0,
+         subtasks=None):
+    return {"failure_mode": mode, "container_force": force, "subtasks": subtasks or {},
             "grains": {"source": source, "target": target, "flight": 0, "spilled": 0},
             "pour_pose": {"tilt_deg": tilt, "mouth_above_rim": above,
                           "mouth_axis_distance": axis}}
@@ -37,3 +38,30 @@ def test_the_first_failure_is_kept_with_its_stage():
     assert summarize([carry.as_dict(), pour.as_dict(), after.as_dict(), None]) == {
         "container_collision/before_tilt": 1, "container_collision/emptied": 1,
         "spillage/pouring": 1}
+
+
+def test_a_timeout_says_where_the_trial_stood_and_for_how_long_it_had_not_moved():
+    held = {"right_grasp": True, "left_grasp": True, "start_pouring": False}
+    stall = FailureTrace()
+    stall.update(0, info(above=0.30, axis=0.20))
+    stall.update(1, info(above=0.20, axis=0.10, subtasks={"right_grasp": True}))
+    for step in range(2, 10):  # carried over the target, then held there (drifting < 10 mm)
+        stall.update(step, info(above=0.06 + 0.001 * step, axis=0.03, subtasks=held))
+    stall.finish(9, info(above=0.069, axis=0.03, subtasks=held))
+    record = stall.as_dict()
+    assert record["failure_mode"] == "timeout" and record["stage"] == "before_tilt"
+    assert record["step"] == 9 and record["still_steps"] == 8
+    assert record["reached"] == {"right_grasp": 1, "left_grasp": 2}
+
+    moving = FailureTrace()
+    for step in range(10):  # still tilting at the end
+        moving.update(step, info(tilt=10.0 * step, subtasks=held))
+    moving.finish(9, info(tilt=90.0, subtasks=held))
+    assert moving.as_dict()["still_steps"] == 1 and moving.as_dict()["stage"] == "pouring"
+
+    failed = FailureTrace()  # a label that fired keeps its record
+    failed.update(0, info("spillage"))
+    failed.finish(5, info())
+    assert failed.as_dict()["failure_mode"] == "spillage" and "still_steps" not in failed.as_dict()
+    assert summarize([record, moving.as_dict()]) == {"timeout/before_tilt": 1,
+                                                     "timeout/pouring": 1}

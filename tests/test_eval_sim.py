@@ -46,11 +46,11 @@ def test_eval_rolls_out_a_checkpoint_and_writes_log_table_and_videos(sweep_dir, 
     for trial in log["trials"]:
         assert {"right_grasp", "left_grasp", "start_pouring", "success"} <= set(trial)
         assert trial["failure_mode"] in {"none", "timeout", *FAILURES}
-        if trial["failure_mode"] in FAILURES:  # the scene where it fired
+        if trial["failure_mode"] == "none":
+            assert trial["failure"] is None
+        else:  # the scene where it fired, or the last one of a timeout
             assert trial["failure"]["failure_mode"] == trial["failure_mode"]
             assert trial["failure"]["step"] < trial["steps"]
-        else:
-            assert trial["failure"] is None
         assert 0 < trial["steps"] <= 24
         # One inference per executed chunk of n_action_steps (6) control steps.
         assert len(trial["inference_latency_s"]) == -(-trial["steps"] // 6)

@@ -7,8 +7,12 @@ follows one trial's ``info`` and keeps, at the first step with a failure label, 
 tilt and the largest tilt before it, where its mouth was relative to the target's rim, the
 containers' contact force and the grain counts; ``stage`` names the part of the task:
 ``before_tilt`` (the source never tilted past 30°), ``pouring`` (tilted, grains still in
-it) or ``emptied`` (the source was empty). ``summarize`` counts (failure mode, stage) pairs
-over trials.
+it) or ``emptied`` (the source was empty). A trial that ran out of steps with no label
+(``timeout``) gets the same record from its last step, with ``still_steps``: for how many
+steps at its end the source's mouth and tilt had stayed within 10 mm and 3° of where that
+stretch began (a policy that stalls, against one still under way). Every record also has
+``reached``: the step at which each subtask was first reached. ``summarize`` counts
+(failure mode, stage) pairs over trials.
 """
 
 from __future__ import annotations
@@ -17,29 +21,49 @@ from collections import Counter
 from collections.abc import Iterable, Mapping
 
 TILTED_DEG = 30.0
+STILL_M, STILL_DEG = 0.010, 3.0  # the source's mouth "still": within these of a reference
 
 
 class FailureTrace:
     def __init__(self):
         self.max_tilt_deg = 0.0
         self.record: dict | None = None
+        self.reached: dict[str, int] = {}
+        self._still_pose: Mapping | None = None  # where the current still stretch began
+        self._still_since = 0
 
     def update(self, step: int, info: Mapping) -> None:
         if self.record is not None or "pour_pose" not in info:
             return
         pose = info["pour_pose"]
+        for name, done in info.get("subtasks", {}).items():
+            if done:
+                self.reached.setdefault(name, step)
         if info.get("failure_mode", "none") == "none":
             self.max_tilt_deg = max(self.max_tilt_deg, pose["tilt_deg"])
+            if self._still_pose is None or not _near(pose, self._still_pose):
+                self._still_pose, self._still_since = pose, step
             return
+        self.record = self._record(step, info, info["failure_mode"])
+
+    def finish(self, step: int, info: Mapping) -> None:
+        """A trial whose last step, ``step`` (``info``), came without a failure label and
+        without success."""
+        if self.record is None and "pour_pose" in info:
+            self.record = self._record(step, info, "timeout")
+            self.record["still_steps"] = step - self._still_since + 1
+
+    def _record(self, step: int, info: Mapping, failure_mode: str) -> dict:
+        pose = info["pour_pose"]
         grains = dict(info["grains"])
         tilted = max(self.max_tilt_deg, pose["tilt_deg"]) >= TILTED_DEG
         if grains["source"] == 0 and grains["target"] > 0:
             stage = "emptied"
         else:
             stage = "pouring" if tilted else "before_tilt"
-        self.record = {
+        return {
             "step": step,
-            "failure_mode": info["failure_mode"],
+            "failure_mode": failure_mode,
             "stage": stage,
             "tilt_deg": pose["tilt_deg"],
             "max_tilt_deg_before": self.max_tilt_deg,
@@ -47,10 +71,17 @@ class FailureTrace:
             "mouth_axis_distance": pose["mouth_axis_distance"],
             "container_force": float(info.get("container_force", 0.0)),
             "grains": grains,
+            "reached": dict(self.reached),
         }
 
     def as_dict(self) -> dict | None:
         return None if self.record is None else dict(self.record)
+
+
+def _near(pose: Mapping, reference: Mapping) -> bool:
+    return (abs(pose["tilt_deg"] - reference["tilt_deg"]) <= STILL_DEG
+            and abs(pose["mouth_above_rim"] - reference["mouth_above_rim"]) <= STILL_M
+            and abs(pose["mouth_axis_distance"] - reference["mouth_axis_distance"]) <= STILL_M)
 
 
 def summarize(traces: Iterable[Mapping | None]) -> dict[str, int]:

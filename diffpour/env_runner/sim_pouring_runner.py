@@ -223,7 +223,9 @@ class SimPouringRunner(BaseRunner):
             failure_mode = "none"
         else:  # a trial that reached max_steps without a failure label timed out
             failure_mode = info.get("failure_mode", "none")
-            failure_mode = "timeout" if failure_mode == "none" else failure_mode
+            if failure_mode == "none":
+                failure_mode = "timeout"
+                trial.failure.finish(trial.steps - 1, info)
         return {
             "trial": trial.index,
             "seed": trial.seed,

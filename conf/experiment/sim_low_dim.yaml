@@ -5,11 +5,13 @@
 # reports/study_sim_low_dim.md lists what each setting measured
 # (reports/study_sim_low_dim_notes.md says why). Absolute joint targets and training-time
 # noise on the joint state, hand poses and torque made the grasps (rows C -> D, twice D's
-# noise: row G). 180 demonstrations of simulator version 6, 80 of them with the left reach's
-# commands perturbed (faded out near the grasp, shoves refused), 48 epochs capped at 45
-# minutes, closing gripper commands executed fully closed: row P, 20 right and 19 left
-# grasps of 20, 11 pours, no success (seeds 2,000,000-019: 19, 19, 16 pours, 1 success).
-# Without pour_progress on version-5 data (row N): 18 left grasps, 5 pours, 2 successes.
+# noise: row G). 260 demonstrations of simulator version 6: 100 plain, 80 with the left
+# reach's commands perturbed (faded out near the grasp, shoves refused), 80 with the left
+# arm's commands perturbed by 0.01 rad while it carries, pours and turns upright (DART where
+# the policy failed); 20 epochs (41 minutes on a 2-core AMD EPYC), closing gripper commands
+# executed fully closed. Row R: 2 and 4 successes of 20 on seeds 1,000,000-019 and
+# 2,000,000-019 (6 on 3,000,000-019); its replicate R1 (training.seed=1): 3 and 5; row P,
+# without the pour's perturbed demonstrations: 0 and 1.
 #
 #   python train.py +experiment=sim_low_dim
 #   python eval.py checkpoint=outputs/.../checkpoints/latest.ckpt
@@ -23,13 +25,16 @@ defaults:
 exp_name: sim_low_dim
 
 task:
-  dataset_path: data/sim_pouring_low_dim_v6_perturbed.zarr   # simulator version 6
+  dataset_path: data/sim_pouring_low_dim_v6_dart_pour.zarr   # simulator version 6
   dataset:
-    n_demonstrations: 180     # 100 plain (seeds 0-), then 80 perturbed (seeds 100-)
+    n_demonstrations: 260     # 100 plain (seeds 0-), then the perturbed groups below
     perturbed:                # groups, collected in this order after the plain ones
-      - n_demonstrations: 80
+      - n_demonstrations: 80  # the left reach (the collector's fade and shove limit)
         seed_offset: 100
-        settings: {std: 0.03, time_constant: 0.5}   # rad, s; the collector's fade and shove limit
+        settings: {std: 0.03, time_constant: 0.5}   # rad, s
+      - n_demonstrations: 80  # the carry, the pour and the turn upright
+        seed_offset: 300
+        settings: {std: 0.01, time_constant: 0.5, phases: [APPROACH, POUR, WAIT, UPRIGHT]}
   env_runner:
     n_trials: 20
 
@@ -66,7 +71,7 @@ optimizer:
   lr: 3.0e-4
 
 training:
-  num_epochs: 48              # 626 steps each at batch 128; the budget ends it on a slow host
+  num_epochs: 20              # 920 steps each at batch 128; the budget ends it on a slow host
   max_train_minutes: 45
   lr_warmup_steps: 300
   val_every: 5

@@ -18,7 +18,6 @@ import multiprocessing as mp
 import os
 from collections.abc import Iterator, Mapping
 from concurrent.futures import ProcessPoolExecutor
-from itertools import repeat
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +112,20 @@ def _computed(episodes: list[dict], cfg: ProgressConfig, model: DualArmModel | N
     if n_workers <= 1:
         yield from (episode_progress(episode, cfg, model) for episode in episodes)
         return
-    # spawn, as the collector: a forked process would inherit the trainer's torch threads
-    with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn")) as pool:
-        yield from pool.map(episode_progress, episodes, repeat(cfg), repeat(model))
+    # spawn, as the collector: a forked process would inherit the trainer's torch threads.
+    # The settings and the arms' model reach each worker once, not with every episode.
+    with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn"),
+                             initializer=_init_worker, initargs=(cfg, model)) as pool:
+        yield from pool.map(_worker_progress, episodes)
+
+
+_worker_args: tuple[ProgressConfig, DualArmModel | None] | None = None
+
+
+def _init_worker(cfg: ProgressConfig, model: DualArmModel | None) -> None:
+    global _worker_args
+    _worker_args = (cfg, model)
+
+
+def _worker_progress(episode: dict) -> np.ndarray:
+    return episode_progress(episode, *_worker_args)

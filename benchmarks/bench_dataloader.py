@@ -7,7 +7,10 @@ and decode times are those of camera footage, not of flat synthetic blobs), then
   and the projected in-memory size of 150 demos x 300 steps x 3 cameras;
 - samples/s of a torch DataLoader (batch 64) with 0 and 2 workers, disk vs memory, and
   with frames returned as uint8 instead of float32 (in-memory);
-- peak RSS of the main process and of the workers.
+- peak RSS of the main process and of the workers;
+- for a dataset without cameras (joint state and torque), ms per batch of 128 gathered in
+  one index per key (``__getitems__``, what the DataLoader calls) against one window at a
+  time, in the same run.
 
     .venv/bin/python benchmarks/bench_dataloader.py            # the issue's setting
     .venv/bin/python benchmarks/bench_dataloader.py --quick    # a short smoke run
@@ -120,6 +123,27 @@ def loader_rate(
     return rate, cpu_ms
 
 
+def low_dim_batch_ms(path: Path, horizon: int, n_obs_steps: int, batch: int,
+                     n_batches: int) -> tuple[float, float]:
+    """(ms per batch gathered at once, ms per batch read one window at a time), both
+    collated as the DataLoader does."""
+    meta = {"obs": {"robot_state": {"shape": [16], "type": "low_dim"},
+                    "joint_torque": {"shape": [14], "type": "low_dim"}},
+            "action": {"shape": [16]}}
+    ds = PouringImageDataset(path, meta, horizon=horizon, n_obs_steps=n_obs_steps,
+                             n_action_steps=6)
+    rng = np.random.default_rng(0)
+    batches = [rng.integers(0, len(ds), batch).tolist() for _ in range(n_batches)]
+    collate = torch.utils.data.default_collate
+    timings = []
+    for fetch in (ds.__getitems__, lambda idx: [ds[i] for i in idx]):
+        t0 = time.perf_counter()
+        for idx in batches:
+            collate(fetch(idx))
+        timings.append((time.perf_counter() - t0) / n_batches * 1e3)
+    return timings[0], timings[1]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=10)
@@ -190,6 +214,14 @@ def main() -> None:
                     f"on {cores} idle core(s)"
                 )
             del ds
+
+        at_once, one_by_one = low_dim_batch_ms(
+            path, args.horizon, args.n_obs_steps, batch=128, n_batches=max(args.batches, 20)
+        )
+        print(
+            f"  without cameras, batch 128: {at_once:.2f} ms gathered at once, "
+            f"{one_by_one:.2f} ms one window at a time ({one_by_one / at_once:.1f}x)"
+        )
 
     self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024

@@ -101,6 +101,9 @@ optimizer:
   betas: [0.95, 0.999]
   eps: 1.0e-8
   weight_decay: 1.0e-6
+  # One multi-tensor kernel (CPU and CUDA): torch's default per-tensor loop on a CPU took
+  # ~21 ms of the low-dim recipe's step on 2 cores, fused ~10 ms.
+  fused: true
 
 training:
   device: auto            # cuda when available, else cpu

@@ -230,3 +230,28 @@ def test_residual_torque_representation(store):
     # The normalizer is fitted on what the policy sees: the residual.
     fitted = res.get_normalizer()["joint_torque"].input_max.numpy()
     np.testing.assert_allclose(fitted, expected.max(0), rtol=1e-6)
+
+
+def test_a_low_dim_batch_is_gathered_at_once_with_the_same_samples(store, monkeypatch):
+    meta = {"obs": {k: SHAPE_META["obs"][k] for k in ("robot_state", "joint_torque")},
+            "action": SHAPE_META["action"]}
+    ds = PouringImageDataset(store, meta, torque_representation="residual")
+    idx = [0, 5, len(ds) - 1, 17, 5]
+    batch = ds.__getitems__(idx)
+    for got, i in zip(batch, idx, strict=True):
+        one = ds[i]
+        torch.testing.assert_close(got["action"], one["action"], rtol=0, atol=0)
+        assert got["obs"].keys() == one["obs"].keys()
+        for key, value in one["obs"].items():
+            torch.testing.assert_close(got["obs"][key], value, rtol=0, atol=0)
+    # The DataLoader takes this path (no window is read alone): the per-sample batch.
+    expected = torch.utils.data.default_collate([ds[i] for i in idx[:4]])
+    monkeypatch.setattr(ds.sampler, "sample_sequence", lambda i: pytest.fail("one by one"))
+    loader = torch.utils.data.DataLoader(ds, batch_size=4, sampler=idx[:4])
+    loaded = next(iter(loader))
+    torch.testing.assert_close(loaded["obs"]["joint_torque"], expected["obs"]["joint_torque"])
+    torch.testing.assert_close(loaded["action"], expected["action"])
+    # With cameras the windows are read one by one (same values as indexing).
+    with_images = PouringImageDataset(store, SHAPE_META)
+    images = with_images.__getitems__([2, 9])
+    torch.testing.assert_close(images[1]["obs"]["camera_2"], with_images[9]["obs"]["camera_2"])

@@ -83,3 +83,19 @@ def test_val_mask_and_downsample():
     train = downsample_mask(~val, 6, seed=0)
     assert train.sum() == 6 and not (train & val).any()
     np.testing.assert_array_equal(downsample_mask(~val, None), ~val)
+
+
+@pytest.mark.parametrize("cache_low_dim", [True, False])
+def test_batched_windows_equal_the_windows_one_by_one(buffer, cache_low_dim):
+    # The images stay in zarr (read window by window); "obs" is gathered from RAM when cached.
+    sampler = SequenceSampler(
+        buffer, sequence_length=5, pad_before=2, pad_after=3, key_first_k={"camera_0": 3},
+        cache_low_dim=cache_low_dim,
+    )
+    idx = [0, len(sampler) - 1, 6, 7, 3, 3]  # both padded ends, an episode boundary, a repeat
+    batch = sampler.sample_sequences(idx)
+    for key in ("obs", "camera_0"):
+        expected = np.stack([sampler.sample_sequence(i)[key] for i in idx])
+        assert batch[key].dtype == expected.dtype
+        np.testing.assert_array_equal(batch[key], expected)
+    assert batch["camera_0"].shape == (6, 3, 8, 8, 3)

@@ -138,11 +138,27 @@ class SequenceSampler:
         rel = np.clip(offset + np.arange(n), 0, ep_end - ep_start - 1)
         return rel + ep_start
 
+    def _window(self, key: str, idx: int) -> np.ndarray:
+        steps = self.window_steps(idx, self.key_first_k.get(key, self.sequence_length))
+        lo, hi = int(steps[0]), int(steps[-1]) + 1
+        block = self._arrays[key][lo:hi]  # one contiguous read, then repeat edges
+        return block[steps - lo]
+
     def sample_sequence(self, idx: int) -> dict[str, np.ndarray]:
+        return {key: self._window(key, idx) for key in self.keys}
+
+    def sample_sequences(self, idx: Iterable[int]) -> dict[str, np.ndarray]:
+        """The windows of samples ``idx`` stacked, (len(idx), steps, ...) per key: one gather
+        per key from the arrays held in RAM (a per-sample slice costs ~70 us of Python, a
+        training batch's worth more than the small policy's step), window by window from
+        the others (a zarr array)."""
+        idx = np.asarray(list(idx), dtype=np.int64)
         out = {}
         for key in self.keys:
-            steps = self.window_steps(idx, self.key_first_k.get(key, self.sequence_length))
-            lo, hi = int(steps[0]), int(steps[-1]) + 1
-            block = self._arrays[key][lo:hi]  # one contiguous read, then repeat edges
-            out[key] = block[steps - lo]
+            values = self._arrays[key]
+            if isinstance(values, np.ndarray):
+                n = self.key_first_k.get(key, self.sequence_length)
+                out[key] = values[self.window_steps(idx, n)]
+            else:
+                out[key] = np.stack([self._window(key, int(i)) for i in idx])
         return out

@@ -5,7 +5,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -213,6 +213,19 @@ class PouringImageDataset(BaseImageDataset):
         obs = self.obs_adapter.window_tensors(sample, self.rgb_dtype)
         action = torch.from_numpy(sample["action"].astype(np.float32, copy=False))
         return {"obs": obs, "action": action}
+
+    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, Any]]:
+        """A batch's samples, as ``[self[i] for i in indices]`` (the DataLoader calls this
+        with a batch's indices). Without cameras they are gathered in one index per key."""
+        if self.rgb_keys:  # frames are decoded and resized one window at a time
+            return [self[i] for i in indices]
+        windows = self.sampler.sample_sequences(indices)
+        obs = self.obs_adapter.window_tensors(windows, self.rgb_dtype)
+        action = torch.from_numpy(windows["action"].astype(np.float32, copy=False))
+        return [
+            {"obs": {key: value[i] for key, value in obs.items()}, "action": action[i]}
+            for i in range(len(action))
+        ]
 
     def __repr__(self) -> str:
         return (

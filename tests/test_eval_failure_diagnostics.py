@@ -1,5 +1,7 @@
 """FailureTrace: the scene at the step a rollout's first failure label fired."""
 
+import pytest
+
 from diffpour.env_runner.failure_diagnostics import FailureTrace, summarize
 
 
@@ -65,3 +67,23 @@ def test_a_timeout_says_where_the_trial_stood_and_for_how_long_it_had_not_moved(
     assert failed.as_dict()["failure_mode"] == "spillage" and "still_steps" not in failed.as_dict()
     assert summarize([record, moving.as_dict()]) == {"timeout/before_tilt": 1,
                                                      "timeout/pouring": 1}
+
+
+def test_a_policy_that_repeats_one_chunk_is_still_over_the_chunk():
+    # A stalled policy replays the same 6-step chunk: up and down by 2 cm within it.
+    zigzag = [0.0, 0.02, -0.005, 0.018, 0.0, 0.015]
+    traces = {window: FailureTrace(window=window) for window in (1, 6)}
+    for trace in traces.values():
+        for step in range(60):  # carried in, 1 cm per step
+            trace.update(step, info(above=0.6 - 0.01 * step, axis=0.30))
+        for step in range(60, 300):
+            trace.update(step, info(above=0.2 + zigzag[step % 6], axis=0.30))
+        trace.finish(299, info(above=0.2 + zigzag[299 % 6], axis=0.30))
+    per_step, per_chunk = traces[1].as_dict(), traces[6].as_dict()
+    assert per_step["still_steps"] <= 2  # every step leaves a 10 mm band
+    assert 230 <= per_chunk["still_steps"] <= 240  # still since the carry ended
+    moved = per_chunk["moved_last_100_steps"]
+    assert moved["mouth_above_rim"] < 0.001 and moved["tilt_deg"] == 0.0
+    assert per_step["moved_last_100_steps"]["mouth_above_rim"] > 0.02
+    with pytest.raises(ValueError, match="window"):
+        FailureTrace(window=0)

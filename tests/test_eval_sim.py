@@ -51,6 +51,10 @@ def test_eval_rolls_out_a_checkpoint_and_writes_log_table_and_videos(sweep_dir, 
         else:  # the scene where it fired, or the last one of a timeout
             assert trial["failure"]["failure_mode"] == trial["failure_mode"]
             assert trial["failure"]["step"] < trial["steps"]
+        if trial["failure_mode"] == "timeout":  # how long it had stood, over each chunk
+            assert 1 <= trial["failure"]["still_steps"] <= trial["steps"]
+            assert set(trial["failure"]["moved_last_100_steps"]) == {
+                "tilt_deg", "mouth_above_rim", "mouth_axis_distance"}
         assert 0 < trial["steps"] <= 24
         # One inference per executed chunk of n_action_steps (6) control steps.
         assert len(trial["inference_latency_s"]) == -(-trial["steps"] // 6)

@@ -10,27 +10,39 @@ containers' contact force and the grain counts; ``stage`` names the part of the 
 it) or ``emptied`` (the source was empty). A trial that ran out of steps with no label
 (``timeout``) gets the same record from its last step, with ``still_steps``: for how many
 steps at its end the source's mouth and tilt had stayed within 10 mm and 3° of where that
-stretch began (a policy that stalls, against one still under way). Every record also has
-``reached``: the step at which each subtask was first reached. ``summarize`` counts
-(failure mode, stage) pairs over trials.
+stretch began (a policy that stalls, against one still under way), the pose averaged over
+each ``window`` steps (the runner's ``n_action_steps``: a stalled policy may repeat one chunk
+that moves the source by centimetres and back every chunk), and ``moved_last_100_steps``:
+how far that averaged pose went over the last 100 steps (the largest change of each value:
+a policy that creeps a centimetre a second leaves the band soon, yet has all but stopped).
+Every record also has ``reached``: the step at which each subtask was first reached.
+``summarize`` counts (failure mode, stage) pairs over trials.
 """
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterable, Mapping
 
 TILTED_DEG = 30.0
 STILL_M, STILL_DEG = 0.010, 3.0  # the source's mouth "still": within these of a reference
+LAST_STEPS = 100  # 10 s at the simulator's 10 Hz
+
+
+POSE_KEYS = ("tilt_deg", "mouth_above_rim", "mouth_axis_distance")
 
 
 class FailureTrace:
-    def __init__(self):
+    def __init__(self, window: int = 1):
+        if window < 1:
+            raise ValueError(f"FailureTrace: window must be >= 1 step, found {window}")
         self.max_tilt_deg = 0.0
         self.record: dict | None = None
         self.reached: dict[str, int] = {}
+        self._recent: deque[Mapping] = deque(maxlen=window)  # the poses averaged
         self._still_pose: Mapping | None = None  # where the current still stretch began
         self._still_since = 0
+        self._means: deque[Mapping] = deque(maxlen=LAST_STEPS)  # the averaged poses
 
     def update(self, step: int, info: Mapping) -> None:
         if self.record is not None or "pour_pose" not in info:
@@ -41,8 +53,12 @@ class FailureTrace:
                 self.reached.setdefault(name, step)
         if info.get("failure_mode", "none") == "none":
             self.max_tilt_deg = max(self.max_tilt_deg, pose["tilt_deg"])
-            if self._still_pose is None or not _near(pose, self._still_pose):
-                self._still_pose, self._still_since = pose, step
+            self._recent.append(pose)
+            mean = {key: sum(p[key] for p in self._recent) / len(self._recent)
+                    for key in POSE_KEYS}
+            self._means.append(mean)
+            if self._still_pose is None or not _near(mean, self._still_pose):
+                self._still_pose, self._still_since = mean, step
             return
         self.record = self._record(step, info, info["failure_mode"])
 
@@ -52,6 +68,10 @@ class FailureTrace:
         if self.record is None and "pour_pose" in info:
             self.record = self._record(step, info, "timeout")
             self.record["still_steps"] = step - self._still_since + 1
+            self.record["moved_last_100_steps"] = {
+                key: max(m[key] for m in self._means) - min(m[key] for m in self._means)
+                for key in POSE_KEYS
+            } if self._means else None
 
     def _record(self, step: int, info: Mapping, failure_mode: str) -> dict:
         pose = info["pour_pose"]

@@ -250,7 +250,7 @@ class SimPouringRunner(BaseRunner):
             video_dir.mkdir(parents=True, exist_ok=True)
         pending = deque(
             _Trial(k, self.seed_start + k, adapter.new_history(), adapter.new_episode(),
-                   k < self.n_videos)
+                   k < self.n_videos, failure=FailureTrace(window=self.n_action_steps))
             for k in range(self.n_trials)
         )
         results: list[dict[str, Any]] = []

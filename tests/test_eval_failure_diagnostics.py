@@ -87,3 +87,17 @@ def test_a_policy_that_repeats_one_chunk_is_still_over_the_chunk():
     assert per_step["moved_last_100_steps"]["mouth_above_rim"] > 0.02
     with pytest.raises(ValueError, match="window"):
         FailureTrace(window=0)
+
+
+def test_kept_poses_are_the_path_to_the_failure():
+    trace = FailureTrace(keep_poses=True)
+    for step in range(5):
+        trace.update(step, info(tilt=10.0 * step, source=50 - step))
+    trace.update(5, info("spillage", tilt=50.0, source=44))
+    trace.update(6, info(tilt=60.0))  # after the record: not kept
+    poses = trace.as_dict()["poses"]
+    assert [row[0] for row in poses] == [0, 1, 2, 3, 4, 5]
+    assert poses[5] == [5, 50.0, 0.05, 0.02, 44]
+    plain = FailureTrace()
+    plain.update(0, info("spillage"))
+    assert "poses" not in plain.as_dict()

@@ -38,7 +38,8 @@ def _checkpoint(sweep, variant):
 def test_eval_rolls_out_a_checkpoint_and_writes_log_table_and_videos(sweep_dir, tmp_path):
     out = tmp_path / "eval"
     proc = run_script("eval.py", f"checkpoint={_checkpoint(sweep_dir, 'multi_view_torque')}",
-                      f"output_dir={out}", "n_trials=2", *SIM_EVAL, timeout=300)
+                      f"output_dir={out}", "n_trials=2", *SIM_EVAL,
+                      "task.eval_runner.keep_failure_poses=true", timeout=300)
     log = json.loads((out / "eval_log.json").read_text())
     assert log["n_trials"] == 2 and len(log["trials"]) == 2
     seeds = [t["seed"] for t in log["trials"]]
@@ -51,6 +52,9 @@ def test_eval_rolls_out_a_checkpoint_and_writes_log_table_and_videos(sweep_dir, 
         else:  # the scene where it fired, or the last one of a timeout
             assert trial["failure"]["failure_mode"] == trial["failure_mode"]
             assert trial["failure"]["step"] < trial["steps"]
+            # Every step's pose up to the record's (keep_failure_poses).
+            poses = trial["failure"]["poses"]
+            assert [row[0] for row in poses] == list(range(trial["failure"]["step"] + 1))
         if trial["failure_mode"] == "timeout":  # how long it had stood, over each chunk
             assert 1 <= trial["failure"]["still_steps"] <= trial["steps"]
             assert set(trial["failure"]["moved_last_100_steps"]) == {

@@ -111,6 +111,7 @@ eval_runner:
   max_steps: 900
   n_workers: 2
   n_videos: 3
+  keep_failure_poses: false      # each failed trial's per-step pour pose in eval_log.json (failure.poses)
   num_inference_steps: null
   env_kwargs: ${task.env_runner.env_kwargs}
   safety:                       # as above; eval.py ... task.eval_runner.safety.enabled=true

@@ -15,7 +15,9 @@ each ``window`` steps (the runner's ``n_action_steps``: a stalled policy may rep
 that moves the source by centimetres and back every chunk), and ``moved_last_100_steps``:
 how far that averaged pose went over the last 100 steps (the largest change of each value:
 a policy that creeps a centimetre a second leaves the band soon, yet has all but stopped).
-Every record also has ``reached``: the step at which each subtask was first reached.
+Every record also has ``reached``: the step at which each subtask was first reached, and,
+with ``keep_poses``, ``poses``: [step, tilt, mouth height, mouth distance, grains in the
+source] of every step up to the record's (a trial's path to its failure, for plots).
 ``summarize`` counts (failure mode, stage) pairs over trials.
 """
 
@@ -33,9 +35,10 @@ POSE_KEYS = ("tilt_deg", "mouth_above_rim", "mouth_axis_distance")
 
 
 class FailureTrace:
-    def __init__(self, window: int = 1):
+    def __init__(self, window: int = 1, keep_poses: bool = False):
         if window < 1:
             raise ValueError(f"FailureTrace: window must be >= 1 step, found {window}")
+        self.poses: list[list[float]] | None = [] if keep_poses else None
         self.max_tilt_deg = 0.0
         self.record: dict | None = None
         self.reached: dict[str, int] = {}
@@ -48,6 +51,9 @@ class FailureTrace:
         if self.record is not None or "pour_pose" not in info:
             return
         pose = info["pour_pose"]
+        if self.poses is not None:
+            self.poses.append([step, *(pose[key] for key in POSE_KEYS),
+                               info["grains"]["source"]])
         for name, done in info.get("subtasks", {}).items():
             if done:
                 self.reached.setdefault(name, step)
@@ -95,7 +101,11 @@ class FailureTrace:
         }
 
     def as_dict(self) -> dict | None:
-        return None if self.record is None else dict(self.record)
+        if self.record is None:
+            return None
+        if self.poses is None:
+            return dict(self.record)
+        return {**self.record, "poses": list(self.poses)}
 
 
 def _near(pose: Mapping, reference: Mapping) -> bool:

@@ -134,8 +134,10 @@ class SimPouringRunner(BaseRunner):
         show_progress: bool = True,
         safety: dict | ActionSafetyConfig | None = None,
         progress: dict | None = None,
+        keep_failure_poses: bool = False,
     ):
         super().__init__(output_dir)
+        self.keep_failure_poses = bool(keep_failure_poses)
         self.env_kwargs = dict(env_kwargs or {})
         self.obs_adapter = ObservationAdapter(shape_meta, n_obs_steps, torque_representation)
         if self.obs_adapter.observes_progress:
@@ -250,7 +252,8 @@ class SimPouringRunner(BaseRunner):
             video_dir.mkdir(parents=True, exist_ok=True)
         pending = deque(
             _Trial(k, self.seed_start + k, adapter.new_history(), adapter.new_episode(),
-                   k < self.n_videos, failure=FailureTrace(window=self.n_action_steps))
+                   k < self.n_videos, failure=FailureTrace(window=self.n_action_steps,
+                                        keep_poses=self.keep_failure_poses))
             for k in range(self.n_trials)
         )
         results: list[dict[str, Any]] = []

@@ -29,9 +29,7 @@ from collections.abc import Iterable, Mapping
 TILTED_DEG = 30.0
 STILL_M, STILL_DEG = 0.010, 3.0  # the source's mouth "still": within these of a reference
 LAST_STEPS = 100  # 10 s at the simulator's 10 Hz
-
-
-POSE_KEYS = ("tilt_deg", "mouth_above_rim", "mouth_axis_distance")
+POSE_KEYS = ("tilt_deg", "mouth_above_rim", "mouth_axis_distance")  # info["pour_pose"]
 
 
 class FailureTrace:

@@ -123,13 +123,12 @@ def loader_rate(
     return rate, cpu_ms
 
 
-def low_dim_batch_ms(path: Path, horizon: int, n_obs_steps: int, batch: int,
-                     n_batches: int) -> tuple[float, float]:
+def low_dim_batch_ms(path: Path, shape_meta: dict, horizon: int, n_obs_steps: int,
+                     batch: int, n_batches: int) -> tuple[float, float]:
     """(ms per batch gathered at once, ms per batch read one window at a time), both
-    collated as the DataLoader does."""
-    meta = {"obs": {"robot_state": {"shape": [16], "type": "low_dim"},
-                    "joint_torque": {"shape": [14], "type": "low_dim"}},
-            "action": {"shape": [16]}}
+    collated as the DataLoader does, for ``shape_meta`` without its cameras."""
+    obs = {key: spec for key, spec in shape_meta["obs"].items() if spec["type"] != "rgb"}
+    meta = {**shape_meta, "obs": obs}
     ds = PouringImageDataset(path, meta, horizon=horizon, n_obs_steps=n_obs_steps,
                              n_action_steps=6)
     rng = np.random.default_rng(0)
@@ -216,7 +215,8 @@ def main() -> None:
             del ds
 
         at_once, one_by_one = low_dim_batch_ms(
-            path, args.horizon, args.n_obs_steps, batch=128, n_batches=max(args.batches, 20)
+            path, shape_meta, args.horizon, args.n_obs_steps, batch=128,
+            n_batches=max(args.batches, 20),
         )
         print(
             f"  without cameras, batch 128: {at_once:.2f} ms gathered at once, "

@@ -23,10 +23,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from diffpour.common.cli import parse_path_and_options, run_command  # noqa: E402
+from diffpour.env_runner.failure_diagnostics import POSE_KEYS  # noqa: E402
 
 OPTIONS = ("out",)
-PANELS = (("tilt [deg]", 1, 1.0), ("mouth above rim [cm]", 2, 100.0),
-          ("mouth from axis [cm]", 3, 100.0))  # title, column of a pose row, scale
+# (title, column of a kept pose row [step, *POSE_KEYS, grains], scale)
+PANELS = tuple(
+    (title, 1 + POSE_KEYS.index(key), scale)
+    for title, key, scale in (("tilt [deg]", "tilt_deg", 1.0),
+                              ("mouth above rim [cm]", "mouth_above_rim", 100.0),
+                              ("mouth from axis [cm]", "mouth_axis_distance", 100.0))
+)
 
 
 def failed_paths(log: dict) -> list[dict]:
